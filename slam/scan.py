@@ -1,0 +1,192 @@
+"""Laser scans and the point sets the matchers work on.
+
+seed 003, section II: every point is a Gaussian random vector. A beam (r, phi) with
+independent range and bearing noise becomes a point p = (r cos phi, r sin phi) with
+covariance P_p = J diag(sigma_r^2, sigma_phi^2) J^T, J = d p / d (r, phi).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from slam.errors import ScanError
+from slam.geometry import Array, rotation, transform_points
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RangeBearingNoise:
+    """Beam noise: sigma_range_m [m] (plus range_fraction * r) and sigma_bearing_rad [rad]."""
+
+    sigma_range_m: float = 0.02
+    sigma_bearing_rad: float = float(np.deg2rad(0.25))
+    range_fraction: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.sigma_range_m <= 0 or self.sigma_bearing_rad <= 0 or self.range_fraction < 0:
+            raise ScanError(
+                "noise: sigma_range_m and sigma_bearing_rad must be > 0, range_fraction >= 0"
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class LaserScan:
+    """One 2D laser scan.
+
+    ranges: (N,) [m]; beam i has bearing angle_min + i * angle_increment [rad].
+    Beams that are NaN, inf, <= 0, < range_min or >= range_max are no-returns.
+    """
+
+    stamp: float
+    angle_min: float
+    angle_increment: float
+    ranges: FloatArray
+    range_min: float = 0.0
+    range_max: float = 80.0
+    intensities: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        ranges = np.asarray(self.ranges, dtype=np.float64)
+        object.__setattr__(self, "ranges", ranges)
+        if ranges.ndim != 1 or ranges.size == 0:
+            raise ScanError(f"ranges: expected a non-empty 1-D array, got shape {ranges.shape}")
+        if not np.isfinite(self.angle_min) or not np.isfinite(self.angle_increment):
+            raise ScanError("angle_min and angle_increment must be finite")
+        if self.angle_increment == 0.0:
+            raise ScanError("angle_increment must be non-zero")
+        if abs(self.angle_increment) * (ranges.size - 1) > 2.0 * np.pi + 1e-9:
+            raise ScanError(
+                f"angle_increment: {ranges.size} beams of {self.angle_increment} rad "
+                "span more than a full turn"
+            )
+        if not (np.isfinite(self.range_min) and self.range_min >= 0.0):
+            raise ScanError(f"range_min must be finite and >= 0, got {self.range_min}")
+        if not (self.range_max > self.range_min):
+            raise ScanError(
+                f"range_max ({self.range_max}) must be greater than range_min ({self.range_min})"
+            )
+        if not np.isfinite(self.stamp):
+            raise ScanError("stamp must be finite")
+        if self.intensities is not None:
+            inten = np.asarray(self.intensities, dtype=np.float64)
+            if inten.shape != ranges.shape:
+                raise ScanError(
+                    f"intensities: expected shape {ranges.shape} like ranges, got {inten.shape}"
+                )
+            object.__setattr__(self, "intensities", inten)
+
+    @property
+    def angles(self) -> FloatArray:
+        return self.angle_min + self.angle_increment * np.arange(self.ranges.size)
+
+    def valid_mask(self, max_range_m: float | None = None) -> NDArray[np.bool_]:
+        """Beams that returned: finite, > 0, within [range_min, range_max) (and max_range_m)."""
+        r = self.ranges
+        upper = self.range_max if max_range_m is None else min(self.range_max, max_range_m)
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(r) & (r > 0.0) & (r >= self.range_min) & (r < upper)
+
+    def to_points(
+        self,
+        noise: RangeBearingNoise = RangeBearingNoise(),
+        T_base_laser: ArrayLike = (0.0, 0.0, 0.0),
+        max_range_m: float | None = None,
+    ) -> Points2D:
+        """Valid beams as points in the robot base frame, each with its 2x2 covariance."""
+        mask = self.valid_mask(max_range_m)
+        r = self.ranges[mask]
+        phi = self.angles[mask]
+        c, s = np.cos(phi), np.sin(phi)
+        sigma_r = noise.sigma_range_m + noise.range_fraction * r
+        # J = [[cos phi, -r sin phi], [sin phi, r cos phi]]; P = J diag(sr^2, sphi^2) J^T
+        var_r = sigma_r**2
+        var_t = (r * noise.sigma_bearing_rad) ** 2
+        cov = np.empty((r.size, 2, 2))
+        cov[:, 0, 0] = c * c * var_r + s * s * var_t
+        cov[:, 1, 1] = s * s * var_r + c * c * var_t
+        cov[:, 0, 1] = cov[:, 1, 0] = c * s * (var_r - var_t)
+        xy = np.column_stack((r * c, r * s))
+        return Points2D(xy, cov).transformed(np.asarray(T_base_laser, dtype=np.float64))
+
+
+@dataclass(frozen=True, eq=False)
+class Points2D:
+    """A 2D point set with per-point covariance: xy (N, 2) [m], cov (N, 2, 2) [m^2].
+
+    The k-d tree and the line normals are computed once, on first use.
+    """
+
+    xy: FloatArray
+    cov: FloatArray
+    normal_radius_m: float = field(default=0.25, compare=False)
+
+    def __post_init__(self) -> None:
+        xy = np.ascontiguousarray(self.xy, dtype=np.float64)
+        cov = np.ascontiguousarray(self.cov, dtype=np.float64)
+        if xy.ndim != 2 or xy.shape[1] != 2:
+            raise ScanError(f"points: expected shape (N, 2), got {xy.shape}")
+        if cov.shape != (xy.shape[0], 2, 2):
+            raise ScanError(f"covariances: expected shape ({xy.shape[0]}, 2, 2), got {cov.shape}")
+        object.__setattr__(self, "xy", xy)
+        object.__setattr__(self, "cov", cov)
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+    @classmethod
+    def isotropic(cls, xy: ArrayLike, sigma_m: float) -> Points2D:
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        cov = np.broadcast_to(np.eye(2) * sigma_m**2, (xy.shape[0], 2, 2)).copy()
+        return cls(xy, cov)
+
+    @classmethod
+    def concatenate(cls, parts: list[Points2D]) -> Points2D:
+        if not parts:
+            return cls(np.zeros((0, 2)), np.zeros((0, 2, 2)))
+        return cls(np.vstack([p.xy for p in parts]), np.concatenate([p.cov for p in parts]))
+
+    def transformed(self, T: Array) -> Points2D:
+        """T (+) points; covariances rotated by R(theta)."""
+        if not np.any(T):
+            return self
+        R = rotation(float(T[2]))
+        return Points2D(transform_points(T, self.xy), R @ self.cov @ R.T, self.normal_radius_m)
+
+    def subset(self, index: NDArray[np.int64] | NDArray[np.bool_]) -> Points2D:
+        return Points2D(self.xy[index], self.cov[index], self.normal_radius_m)
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        return cKDTree(self.xy)
+
+    @cached_property
+    def normals(self) -> FloatArray:
+        """(N, 2) unit normals of the local line through each point's neighbours.
+
+        Rows are NaN where fewer than 3 neighbours lie within normal_radius_m.
+        """
+        n = len(self)
+        normals = np.full((n, 2), np.nan)
+        if n < 3:
+            return normals
+        k = min(8, n)
+        d, idx = self.tree.query(self.xy, k=k)
+        ok = (d <= self.normal_radius_m).sum(axis=1) >= 3
+        w = (d <= self.normal_radius_m)[..., None]
+        nb = self.xy[idx]
+        cnt = w.sum(axis=1)
+        mean = (nb * w).sum(axis=1) / np.maximum(cnt, 1)
+        dev = (nb - mean[:, None, :]) * w
+        sxx = (dev[..., 0] ** 2).sum(axis=1)
+        syy = (dev[..., 1] ** 2).sum(axis=1)
+        sxy = (dev[..., 0] * dev[..., 1]).sum(axis=1)
+        # smallest-eigenvalue eigenvector of [[sxx, sxy], [sxy, syy]]
+        angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy) + 0.5 * np.pi
+        normals[ok] = np.column_stack((np.cos(angle), np.sin(angle)))[ok]
+        return normals

@@ -1,0 +1,21 @@
+"""Shared, seeded fixtures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA = Path(__file__).parent / "data"
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(20261214)
+
+
+@pytest.fixture
+def data_dir() -> Path:
+    return DATA
