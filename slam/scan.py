@@ -161,6 +161,14 @@ class Points2D:
     def subset(self, index: NDArray[np.int64] | NDArray[np.bool_]) -> Points2D:
         return Points2D(self.xy[index], self.cov[index], self.normal_radius_m)
 
+    def voxel_downsample(self, voxel_m: float) -> Points2D:
+        """Keep one point per voxel_m x voxel_m cell (the first in order)."""
+        if len(self) == 0:
+            return self
+        cells = np.floor(self.xy / voxel_m).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        return self.subset(np.sort(first))
+
     @cached_property
     def tree(self) -> cKDTree:
         return cKDTree(self.xy)

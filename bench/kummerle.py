@@ -1,0 +1,99 @@
+"""Kümmerle et al. 2009 relations benchmark on Intel and ACES, beside Cartographer.
+
+Runs ``slamd run`` (default parameters) on each log from ../shared/data, scores the
+trajectory with ``slamd eval --json`` and prints one table per dataset with
+Cartographer's published figures (Hess et al. 2016, Table II accuracy, Table V speed).
+
+    .venv/bin/python bench/kummerle.py [--datasets intel aces] [--out out/bench]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+SLAMD = [sys.executable, "-m", "slam.cli"]
+
+# Hess et al. 2016: Table II means (quoted in issue 2) and Table V data / wall seconds.
+CARTOGRAPHER = {
+    "intel": {"abs_dt_m": 0.0229, "abs_dyaw_deg": 0.453, "data_s": 2691, "wall_s": 179},
+    "aces": {"abs_dt_m": 0.0375, "abs_dyaw_deg": 0.373, "data_s": 1366, "wall_s": 41},
+}
+TARGETS = {
+    "intel": {"abs_dt_m": 0.0229, "abs_dyaw_deg": 0.453, "rtf": 15.0},
+    "aces": {"abs_dt_m": 0.0375, "abs_dyaw_deg": 0.373, "rtf": 33.0},
+}
+
+
+def run_dataset(name: str, out: Path, extra: list[str]) -> tuple[dict, dict]:
+    log = DATA / name / f"{name}.clf.bz2"
+    rel = DATA / name / f"{name}.relations"
+    run_dir = out / name
+    subprocess.run(
+        [*SLAMD, "run", str(log), "--out", str(run_dir), "--quiet", *extra], check=True, cwd=ROOT
+    )
+    summary = json.loads((run_dir / "summary.json").read_text())
+    scored = subprocess.run(
+        [*SLAMD, "eval", str(run_dir / "trajectory.tum"), "--relations", str(rel), "--json"],
+        check=True, capture_output=True, text=True, cwd=ROOT,
+    )
+    return summary, json.loads(scored.stdout)
+
+
+def mark(ok: bool) -> str:
+    return "meets" if ok else "MISSES"
+
+
+def print_table(name: str, summary: dict, score: dict) -> None:
+    c = CARTOGRAPHER[name]
+    t = TARGETS[name]
+    rtf_c = c["data_s"] / c["wall_s"]
+    print(f"\n## {name}  ({score['used']} relations used, {score['unmatched']} without a pose)")
+    print(f"| figure | slamd | Cartographer | target |")
+    print("|---|---|---|---|")
+    print(
+        f"| abs translational error [m] | {score['abs_dt_mean']:.4f} ± {score['abs_dt_std']:.4f}"
+        f" | {c['abs_dt_m']:.4f} | <= {t['abs_dt_m']} ({mark(score['abs_dt_mean'] <= t['abs_dt_m'])}) |"
+    )
+    print(f"| sq. translational error [m²] | {score['sq_dt_mean']:.5f} ± {score['sq_dt_std']:.5f} | - | |")
+    print(
+        f"| abs rotational error [deg] | {score['abs_dyaw_mean']:.3f} ± {score['abs_dyaw_std']:.3f}"
+        f" | {c['abs_dyaw_deg']:.3f} | <= {t['abs_dyaw_deg']} "
+        f"({mark(score['abs_dyaw_mean'] <= t['abs_dyaw_deg'])}) |"
+    )
+    print(f"| sq. rotational error [deg²] | {score['sq_dyaw_mean']:.3f} ± {score['sq_dyaw_std']:.3f} | - | |")
+    rtf = summary["real_time_factor"]
+    print(
+        f"| real-time factor | {rtf:.1f}x ({summary['data_duration_s']:.0f} s in "
+        f"{summary['wall_time_s']:.1f} s) | {rtf_c:.1f}x ({c['data_s']} s in {c['wall_s']} s) "
+        f"| >= {t['rtf']}x ({mark(rtf >= t['rtf'])}) |"
+    )
+    print(
+        f"| nodes / loop closures accepted (proposed) | {summary['nodes']} / "
+        f"{summary['loops_accepted']} ({summary['loops_proposed']}) | | |"
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--datasets", nargs="+", default=["intel", "aces"], choices=list(CARTOGRAPHER))
+    ap.add_argument("--out", default=str(ROOT / "out" / "bench"))
+    ap.add_argument("extra", nargs=argparse.REMAINDER, help="extra `slamd run` options after --")
+    args = ap.parse_args()
+    extra = [a for a in args.extra if a != "--"]
+    print(f"machine: {platform.node()} {platform.machine()}, {platform.processor() or '?'}; "
+          f"python {platform.python_version()}; extra options: {extra or 'none (defaults)'}")
+    for name in args.datasets:
+        summary, score = run_dataset(name, Path(args.out), extra)
+        print_table(name, summary, score)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

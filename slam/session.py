@@ -1,0 +1,319 @@
+"""The SLAM session: scan -> match -> graph -> loop -> map, with no HTTP in it.
+
+Every scan is matched against a local map made of the last few keyframes (in the
+current keyframe's frame). A scan becomes a keyframe, i.e. a graph node, when the robot
+has moved far enough; every other scan is folded into its keyframe and keeps its pose
+relative to it, so each input scan has an output pose that follows the optimised graph.
+Several trajectories share one graph; loop closures are searched across all of them.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from slam.config import SlamConfig
+from slam.errors import SlamError
+from slam.geometry import Array, between, compose, wrap_angle
+from slam.loop_closure import LoopClosure, make_loop_closer
+from slam.maps.occupancy import OccupancyGrid
+from slam.matching import MatchResult, make_matcher
+from slam.pose_graph import PoseGraph2D, odometry_covariance
+from slam.scan import LaserScan, Points2D, RangeBearingNoise
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PRIOR_COVARIANCE = np.diag([1e-6, 1e-6, 1e-8])
+
+
+class UnknownTrajectoryError(SlamError):
+    """The trajectory id does not exist in this session."""
+
+
+@dataclass(frozen=True)
+class ScanUpdate:
+    """What the session did with one scan.
+
+    node_id: the node created for this scan, or the keyframe node it was folded into.
+    pose: T_world_base of this scan after this update (x, y, theta).
+    """
+
+    trajectory_id: int
+    scan_index: int
+    stamp: float
+    node_id: int
+    is_keyframe: bool
+    pose: Array
+    match: MatchResult | None
+    loop_closures: tuple[LoopClosure, ...]
+    proposed_loops: int
+    verified_loops: int
+
+
+@dataclass
+class _Keyframe:
+    node_id: int
+    trajectory_id: int
+    stamp: float
+    scan: LaserScan
+    T_base_laser: Array
+    points: Points2D  # in the robot base frame of this keyframe
+
+
+@dataclass
+class _Trajectory:
+    """Per-trajectory state: where the robot is relative to its current keyframe."""
+
+    trajectory_id: int
+    keyframes: list[int] = field(default_factory=list)
+    last_odom: Array | None = None
+    kf_odom: Array | None = None
+    T_kf_scan: Array = field(default_factory=lambda: np.zeros(3))
+    # (stamp, keyframe node, T_kf_scan) per input scan
+    scan_stamps: list[float] = field(default_factory=list)
+    scan_nodes: list[int] = field(default_factory=list)
+    scan_offsets: list[Array] = field(default_factory=list)
+    local_map: Points2D | None = None
+    initial_pose: Array = field(default_factory=lambda: np.zeros(3))
+    prior_covariance: Array = field(default_factory=lambda: DEFAULT_PRIOR_COVARIANCE)
+
+
+@dataclass
+class SessionStats:
+    scans: int = 0
+    nodes: int = 0
+    matches_failed: int = 0
+    loops_proposed: int = 0
+    loops_verified: int = 0
+    loops_accepted: int = 0
+
+
+class Session:
+    """A map under construction: one pose graph, any number of trajectories."""
+
+    def __init__(self, config: SlamConfig | None = None) -> None:
+        self.config = config or SlamConfig()
+        c = self.config
+        self.noise = RangeBearingNoise(
+            c.noise.sigma_range_m, float(np.deg2rad(c.noise.sigma_bearing_deg)),
+            c.noise.range_fraction,
+        )
+        self.matcher = make_matcher(c.matcher)
+        self.loop_closer = make_loop_closer(c.loop_closure)
+        self.graph = PoseGraph2D()
+        self.stats = SessionStats()
+        self._trajectories: dict[int, _Trajectory] = {}
+        self._keyframes: dict[int, _Keyframe] = {}
+        self._next_node = 0
+
+    # ----------------------------------------------------------------- trajectories
+    def start_trajectory(
+        self, initial_pose: ArrayLike | None = None, covariance: ArrayLike | None = None
+    ) -> int:
+        """A new trajectory; its first node is anchored at initial_pose (world frame)."""
+        tid = len(self._trajectories)
+        traj = _Trajectory(tid)
+        if initial_pose is not None:
+            traj.initial_pose = np.asarray(initial_pose, dtype=np.float64)
+        if covariance is not None:
+            traj.prior_covariance = np.asarray(covariance, dtype=np.float64)
+        self._trajectories[tid] = traj
+        return tid
+
+    def trajectory_ids(self) -> list[int]:
+        return list(self._trajectories)
+
+    def _trajectory(self, trajectory_id: int) -> _Trajectory:
+        try:
+            return self._trajectories[trajectory_id]
+        except KeyError:
+            raise UnknownTrajectoryError(f"trajectory {trajectory_id} does not exist") from None
+
+    # ------------------------------------------------------------------------ scans
+    def add_scan(
+        self,
+        trajectory_id: int,
+        scan: LaserScan,
+        odom_pose: ArrayLike,
+        T_base_laser: ArrayLike = (0.0, 0.0, 0.0),
+    ) -> ScanUpdate:
+        """Match the scan, maybe make it a keyframe, search loops; return its pose."""
+        traj = self._trajectory(trajectory_id)
+        odom = np.asarray(odom_pose, dtype=np.float64)
+        T_bl = np.asarray(T_base_laser, dtype=np.float64)
+        points = scan.to_points(self.noise, T_bl, self.config.noise.max_range_m)
+        self.stats.scans += 1
+
+        if not traj.keyframes:
+            node = self._add_keyframe(traj, scan, T_bl, points, odom, None)
+            update = self._record(traj, scan, node, True, None, (), 0, 0)
+            return update
+
+        # predicted pose of the scan relative to the current keyframe, from odometry
+        assert traj.last_odom is not None and traj.kf_odom is not None
+        T_kf_pred = compose(traj.T_kf_scan, between(traj.last_odom, odom))
+        traj.last_odom = odom
+        result = self._match_local(traj, points, T_kf_pred, between(traj.kf_odom, odom))
+        traj.T_kf_scan = result.T_ref_new if _usable(result, self.config) else T_kf_pred
+        if not _usable(result, self.config):
+            self.stats.matches_failed += 1
+
+        if not self._is_keyframe(traj, scan.stamp):
+            return self._record(traj, scan, traj.keyframes[-1], False, result, (), 0, 0)
+
+        node = self._add_keyframe(traj, scan, T_bl, points, odom, result)
+        report = self.loop_closer.search(
+            self.graph,
+            node,
+            self._loop_reference,
+            points,
+            self.matcher,
+            lambda i: self._eligible_for_loop(node, i),
+        )
+        self.stats.loops_proposed += report.proposed
+        self.stats.loops_verified += report.verified
+        self.stats.loops_accepted += len(report.accepted)
+        if report.accepted:
+            self.graph.update()
+            self._rebuild_local_map(traj)
+        return self._record(
+            traj, scan, node, True, result, tuple(report.accepted), report.proposed,
+            report.verified,
+        )
+
+    def _match_local(
+        self, traj: _Trajectory, points: Points2D, T_kf_pred: Array, T_odom: Array
+    ) -> MatchResult:
+        assert traj.local_map is not None
+        P_init = odometry_covariance(T_odom, self.config.odometry)
+        return self.matcher.match(traj.local_map, points, T_kf_pred, P_init)
+
+    def _is_keyframe(self, traj: _Trajectory, stamp: float) -> bool:
+        k = self.config.keyframe
+        T = traj.T_kf_scan
+        kf = self._keyframes[traj.keyframes[-1]]
+        return bool(
+            np.hypot(T[0], T[1]) >= k.min_distance_m
+            or abs(T[2]) >= np.deg2rad(k.min_angle_deg)
+            or stamp - kf.stamp >= k.max_interval_s
+        )
+
+    def _add_keyframe(
+        self,
+        traj: _Trajectory,
+        scan: LaserScan,
+        T_bl: Array,
+        points: Points2D,
+        odom: Array,
+        result: MatchResult | None,
+    ) -> int:
+        node = self._next_node
+        self._next_node += 1
+        if not traj.keyframes:
+            self.graph.add_node(node, traj.initial_pose, traj.prior_covariance)
+        else:
+            prev = traj.keyframes[-1]
+            assert traj.kf_odom is not None
+            self.graph.add_node(node, compose(self.graph.pose(prev), traj.T_kf_scan))
+            T_odom = between(traj.kf_odom, odom)
+            self.graph.add_odometry(prev, node, T_odom, odometry_covariance(T_odom, self.config.odometry))
+            if result is not None and _usable(result, self.config):
+                self.graph.add_scan_match(prev, node, result.T_ref_new, result.covariance)
+        self.graph.update()
+        self._keyframes[node] = _Keyframe(node, traj.trajectory_id, scan.stamp, scan, T_bl, points)
+        traj.keyframes.append(node)
+        traj.kf_odom = odom
+        traj.last_odom = odom
+        traj.T_kf_scan = np.zeros(3)
+        self.stats.nodes += 1
+        self._rebuild_local_map(traj)
+        return node
+
+    def _rebuild_local_map(self, traj: _Trajectory) -> None:
+        window = traj.keyframes[-self.config.local_map.keyframes :]
+        traj.local_map = self._submap(traj.keyframes[-1], window)
+
+    def _submap(self, center: int, nodes: list[int]) -> Points2D:
+        """Points of ``nodes`` in the frame of node ``center``, voxel-downsampled."""
+        T_w_c = self.graph.pose(center)
+        parts = [
+            self._keyframes[n].points.transformed(between(T_w_c, self.graph.pose(n)))
+            for n in nodes
+        ]
+        return Points2D.concatenate(parts).voxel_downsample(self.config.local_map.voxel_m)
+
+    def _loop_reference(self, node: int) -> Points2D:
+        """A small submap around an earlier node: it and its neighbours on its trajectory."""
+        kf = self._keyframes[node]
+        ids = self._trajectories[kf.trajectory_id].keyframes
+        k = ids.index(node)
+        half = max(1, self.config.local_map.keyframes // 2)
+        return self._submap(node, ids[max(0, k - half) : k + half + 1])
+
+    def _eligible_for_loop(self, node: int, candidate: int) -> bool:
+        """Not one of the nodes the local map already ties the new node to."""
+        kf_new, kf_c = self._keyframes[node], self._keyframes[candidate]
+        if kf_new.trajectory_id != kf_c.trajectory_id:
+            return True
+        return node - candidate > self.config.loop_closure.skip_recent_nodes
+
+    def _record(
+        self,
+        traj: _Trajectory,
+        scan: LaserScan,
+        node: int,
+        is_keyframe: bool,
+        match: MatchResult | None,
+        loops: tuple[LoopClosure, ...],
+        proposed: int,
+        verified: int,
+    ) -> ScanUpdate:
+        traj.scan_stamps.append(scan.stamp)
+        traj.scan_nodes.append(traj.keyframes[-1])
+        traj.scan_offsets.append(traj.T_kf_scan.copy())
+        pose = compose(self.graph.pose(traj.keyframes[-1]), traj.T_kf_scan)
+        return ScanUpdate(
+            traj.trajectory_id, len(traj.scan_stamps) - 1, scan.stamp, node, is_keyframe,
+            pose, match, loops, proposed, verified,
+        )
+
+    # ---------------------------------------------------------------------- results
+    def optimize(self) -> None:
+        """Full batch Levenberg-Marquardt re-optimisation of the whole graph."""
+        self.graph.optimize_batch()
+
+    def trajectory(self, trajectory_id: int) -> tuple[Array, Array]:
+        """(stamps (N,), poses (N, 3)) of every scan of the trajectory, world frame."""
+        traj = self._trajectory(trajectory_id)
+        poses = self.graph.poses()
+        out = np.array(
+            [compose(poses[n], off) for n, off in zip(traj.scan_nodes, traj.scan_offsets)]
+        ).reshape(-1, 3)
+        out[:, 2] = wrap_angle(out[:, 2])
+        return np.asarray(traj.scan_stamps, dtype=np.float64), out
+
+    def keyframe_scans(self) -> list[tuple[LaserScan, Array]]:
+        """(scan, T_world_laser) of every keyframe at its optimised pose."""
+        poses = self.graph.poses()
+        return [
+            (kf.scan, compose(poses[n], kf.T_base_laser)) for n, kf in self._keyframes.items()
+        ]
+
+    def occupancy_grid(self) -> OccupancyGrid:
+        g = self.config.grid
+        return OccupancyGrid.build(
+            self.keyframe_scans(),
+            resolution_m=g.resolution_m,
+            log_odds_hit=g.log_odds_hit,
+            log_odds_miss=g.log_odds_miss,
+            log_odds_min=g.log_odds_min,
+            log_odds_max=g.log_odds_max,
+            max_range_m=g.max_range_m,
+        )
+
+
+def _usable(result: MatchResult, config: SlamConfig) -> bool:
+    return result.converged and result.inliers >= config.matcher.min_inliers
