@@ -6,7 +6,7 @@ Every field has a default that works on all the bundled logs without per-dataset
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -17,7 +17,7 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class MatcherMethod(str, Enum):
+class MatcherMethod(StrEnum):
     pic = "pic"
     icp = "icp"
     icp_point_to_line = "icp_point_to_line"
@@ -43,6 +43,10 @@ class MatcherConfig(_Model):
     # Euclidean association bound for ICP variants and the k-d tree search of pIC
     max_correspondence_m: float = Field(0.5, gt=0, le=10.0)
     min_inliers: int = Field(30, ge=3)
+    # pIC: the k nearest reference points examined per new point (ICNN candidates)
+    candidates: int = Field(6, ge=1, le=32)
+    # ICP variants: reject pairs beyond this many robust sigmas (see slam.matching.icp)
+    trim_factor: float = Field(3.0, gt=0)
 
 
 class KeyframeConfig(_Model):

@@ -98,7 +98,8 @@ class Session:
         self.config = config or SlamConfig()
         c = self.config
         self.noise = RangeBearingNoise(
-            c.noise.sigma_range_m, float(np.deg2rad(c.noise.sigma_bearing_deg)),
+            c.noise.sigma_range_m,
+            float(np.deg2rad(c.noise.sigma_bearing_deg)),
             c.noise.range_fraction,
         )
         self.matcher = make_matcher(c.matcher)
@@ -180,7 +181,13 @@ class Session:
             self.graph.update()
             self._rebuild_local_map(traj)
         return self._record(
-            traj, scan, node, True, result, tuple(report.accepted), report.proposed,
+            traj,
+            scan,
+            node,
+            True,
+            result,
+            tuple(report.accepted),
+            report.proposed,
             report.verified,
         )
 
@@ -219,7 +226,9 @@ class Session:
             assert traj.kf_odom is not None
             self.graph.add_node(node, compose(self.graph.pose(prev), traj.T_kf_scan))
             T_odom = between(traj.kf_odom, odom)
-            self.graph.add_odometry(prev, node, T_odom, odometry_covariance(T_odom, self.config.odometry))
+            self.graph.add_odometry(
+                prev, node, T_odom, odometry_covariance(T_odom, self.config.odometry)
+            )
             if result is not None and _usable(result, self.config):
                 self.graph.add_scan_match(prev, node, result.T_ref_new, result.covariance)
         self.graph.update()
@@ -240,8 +249,7 @@ class Session:
         """Points of ``nodes`` in the frame of node ``center``, voxel-downsampled."""
         T_w_c = self.graph.pose(center)
         parts = [
-            self._keyframes[n].points.transformed(between(T_w_c, self.graph.pose(n)))
-            for n in nodes
+            self._keyframes[n].points.transformed(between(T_w_c, self.graph.pose(n))) for n in nodes
         ]
         return Points2D.concatenate(parts).voxel_downsample(self.config.local_map.voxel_m)
 
@@ -276,8 +284,16 @@ class Session:
         traj.scan_offsets.append(traj.T_kf_scan.copy())
         pose = compose(self.graph.pose(traj.keyframes[-1]), traj.T_kf_scan)
         return ScanUpdate(
-            traj.trajectory_id, len(traj.scan_stamps) - 1, scan.stamp, node, is_keyframe,
-            pose, match, loops, proposed, verified,
+            traj.trajectory_id,
+            len(traj.scan_stamps) - 1,
+            scan.stamp,
+            node,
+            is_keyframe,
+            pose,
+            match,
+            loops,
+            proposed,
+            verified,
         )
 
     # ---------------------------------------------------------------------- results
@@ -290,7 +306,7 @@ class Session:
         traj = self._trajectory(trajectory_id)
         poses = self.graph.poses()
         out = np.array(
-            [compose(poses[n], off) for n, off in zip(traj.scan_nodes, traj.scan_offsets)]
+            [compose(poses[n], off) for n, off in zip(traj.scan_nodes, traj.scan_offsets, strict=True)]
         ).reshape(-1, 3)
         out[:, 2] = wrap_angle(out[:, 2])
         return np.asarray(traj.scan_stamps, dtype=np.float64), out
@@ -298,9 +314,7 @@ class Session:
     def keyframe_scans(self) -> list[tuple[LaserScan, Array]]:
         """(scan, T_world_laser) of every keyframe at its optimised pose."""
         poses = self.graph.poses()
-        return [
-            (kf.scan, compose(poses[n], kf.T_base_laser)) for n, kf in self._keyframes.items()
-        ]
+        return [(kf.scan, compose(poses[n], kf.T_base_laser)) for n, kf in self._keyframes.items()]
 
     def occupancy_grid(self) -> OccupancyGrid:
         g = self.config.grid
