@@ -78,7 +78,8 @@ class OdometryNoiseConfig(_Model):
 class LoopClosureConfig(_Model):
     enabled: bool = True
     search_radius_m: float = Field(4.0, gt=0)
-    # candidate when D^2_M of the relative pose to zero-overlap is within chi2_3 at this level
+    # candidate when the relative translation, reduced by search_radius_m, has D^2_M within
+    # chi2_2 at this level (slam.loop_closure.LoopClosureSearch.candidates)
     candidate_confidence: float = Field(0.99, gt=0.5, lt=1.0)
     # accept when the match is compatible with the graph's guess at this level
     compatibility_confidence: float = Field(0.999, gt=0.5, lt=1.0)

@@ -1,0 +1,354 @@
+"""Loop-closure search and verification (seed 003, section V-C and V-D).
+
+For a new node n the search
+
+1. proposes earlier nodes i that may overlap with n: the graph's relative pose
+   q = (-)x_i (+) x_n (seed 003 eq. 18) has a translation that, reduced by the search
+   radius, is within the chi2_2 gate of its covariance P = H P_B H^T (eqs. 19-21). A
+   vectorised Euclidean pre-filter over the current estimate makes this cheap with
+   thousands of nodes; the Mahalanobis test runs on the nearest survivors only;
+2. matches the new scan against each candidate's points starting from (q, P) (eq. 18 is
+   the initial guess of the pIC of section V-C);
+3. verifies the match (converged, enough inliers, small RMS error) and accepts it only
+   if it is statistically compatible with the guess,
+   D^2 = xi^T (P + P_match)^-1 xi <= chi2_3 with xi = Logmap(q^-1 * T_match);
+4. adds each accepted loop to the graph behind a robust kernel. The caller runs
+   ``graph.update()`` afterwards.
+
+``NoLoopClosure`` has the same interface and never proposes anything.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import TYPE_CHECKING
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from slam.config import LoopClosureConfig
+from slam.errors import ConfigError
+from slam.geometry import Array, rotation, to_gtsam
+from slam.pose_graph import DEFAULT_LOOP_KERNEL, KernelKind, PoseGraph2D, RobustKernel
+from slam.scan import Points2D
+
+if TYPE_CHECKING:
+    from slam.matching.base import Matcher, MatchResult
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "LoopCheck",
+    "LoopClosure",
+    "LoopClosureSearch",
+    "LoopOutcome",
+    "LoopReport",
+    "NoLoopClosure",
+    "make_loop_closer",
+]
+
+ReferencePoints = Callable[[int], Points2D]
+Eligible = Callable[[int], bool]
+
+
+class LoopOutcome(StrEnum):
+    accepted = "accepted"
+    not_converged = "not_converged"
+    too_few_inliers = "too_few_inliers"
+    error_too_large = "error_too_large"
+    incompatible = "incompatible"
+
+
+@dataclass(frozen=True, eq=False)
+class LoopClosure:
+    """An accepted loop: node j's pose in node i's frame, as added to the graph.
+
+    T_i_j: (3,) [m, m, rad]; covariance: (3, 3) GTSAM local coordinates (the match's).
+    """
+
+    i: int
+    j: int
+    T_i_j: Array
+    covariance: Array
+    match: MatchResult
+
+
+@dataclass(frozen=True, eq=False)
+class LoopCheck:
+    """One proposed candidate i for the new node j and what became of it.
+
+    T_guess, P_guess: the graph's relative pose (3,) and covariance (3, 3) (eqs. 18-21).
+    d2_candidate: reduced-translation Mahalanobis distance that made i a candidate [-].
+    d2_compatibility: D^2 of match vs. guess [-]; NaN when the match was not verified.
+    """
+
+    i: int
+    j: int
+    T_guess: Array
+    P_guess: Array
+    d2_candidate: float
+    match: MatchResult
+    d2_compatibility: float
+    outcome: LoopOutcome
+
+
+@dataclass(frozen=True)
+class LoopReport:
+    """proposed: candidates passed the gate and matched; verified: matches that converged
+    with >= min_inliers inliers and RMS error <= max_error_m (before the compatibility
+    gate); accepted: verified and compatible with the graph, added to it."""
+
+    proposed: int
+    verified: int
+    accepted: tuple[LoopClosure, ...]
+    checks: tuple[LoopCheck, ...] = ()
+
+
+class NoLoopClosure:
+    """A loop closer that never proposes anything (loop closure disabled)."""
+
+    def search(
+        self,
+        graph: PoseGraph2D,
+        node: int,
+        reference_points: ReferencePoints,
+        new_points: Points2D,
+        matcher: Matcher,
+        eligible: Eligible | None = None,
+    ) -> LoopReport:
+        return LoopReport(0, 0, ())
+
+
+class LoopClosureSearch:
+    """Propose, match, verify and add loop closures for a new node.
+
+    search_radius_m: nodes whose positions may be this close to the new one overlap [m].
+    candidate_confidence: chi2_2 level of the candidate gate (reduced translation).
+    compatibility_confidence: chi2_3 level of the match-vs-guess gate.
+    skip_recent_nodes: without an ``eligible`` callback, the nodes added just before the
+        new one that are never candidates (the local map already ties them to it).
+    max_candidates: at most this many candidates are matched per new node, nearest first.
+    min_inliers, max_error_m: verification of the match (inliers, RMS error [m]).
+    kernel: robust kernel of the loop factors.
+    max_gate_checks: at most this many relative() evaluations per search (each costs a
+        joint marginal, ~1-10 ms at 3,000 nodes).
+    """
+
+    def __init__(
+        self,
+        search_radius_m: float = 4.0,
+        candidate_confidence: float = 0.99,
+        compatibility_confidence: float = 0.999,
+        skip_recent_nodes: int = 20,
+        max_candidates: int = 3,
+        min_inliers: int = 60,
+        max_error_m: float = 0.08,
+        kernel: RobustKernel = DEFAULT_LOOP_KERNEL,
+        max_gate_checks: int = 20,
+    ) -> None:
+        if search_radius_m <= 0 or max_error_m <= 0:
+            raise ConfigError("loop_closure: search_radius_m and max_error_m must be > 0")
+        for name, p in (
+            ("candidate_confidence", candidate_confidence),
+            ("compatibility_confidence", compatibility_confidence),
+        ):
+            if not 0.0 < p < 1.0:
+                raise ConfigError(f"loop_closure.{name}: must be in (0, 1), got {p}")
+        if skip_recent_nodes < 0 or max_candidates < 1 or min_inliers < 1 or max_gate_checks < 1:
+            raise ConfigError(
+                "loop_closure: skip_recent_nodes >= 0, max_candidates >= 1, min_inliers >= 1 "
+                "and max_gate_checks >= 1 are required"
+            )
+        self.search_radius_m = float(search_radius_m)
+        self.skip_recent_nodes = int(skip_recent_nodes)
+        self.max_candidates = int(max_candidates)
+        self.min_inliers = int(min_inliers)
+        self.max_error_m = float(max_error_m)
+        self.kernel = kernel
+        self.max_gate_checks = int(max_gate_checks)
+        self.chi2_candidate = float(chi2.ppf(candidate_confidence, 2))
+        self.chi2_compatibility = float(chi2.ppf(compatibility_confidence, 3))
+        # largest eigenvalue of each node's translation marginal when it was first seen:
+        # an upper bound of its current one (information only grows), for the pre-filter
+        self._sigma2_bound: dict[int, float] = {}
+        self._bound_graph: PoseGraph2D | None = None
+
+    # ------------------------------------------------------------------ the search
+
+    def search(
+        self,
+        graph: PoseGraph2D,
+        node: int,
+        reference_points: ReferencePoints,
+        new_points: Points2D,
+        matcher: Matcher,
+        eligible: Eligible | None = None,
+    ) -> LoopReport:
+        """Loops from earlier nodes to ``node`` (which must be optimised).
+
+        reference_points(i): candidate i's points (a scan or a small local map) in node i's
+        frame. new_points: the new node's scan in its own frame. eligible(i): whether i
+        may close a loop with ``node``; when given it replaces the skip_recent_nodes rule.
+        Accepted loops are added with graph.add_loop; call graph.update() afterwards.
+        """
+        candidates = self.candidates(graph, node, eligible)
+        checks: list[LoopCheck] = []
+        accepted: list[LoopClosure] = []
+        for i, T_guess, P_guess, d2_cand in candidates:
+            result = matcher.match(reference_points(i), new_points, T_guess, P_guess)
+            check = self._verify(i, node, T_guess, P_guess, d2_cand, result)
+            checks.append(check)
+            if check.outcome is LoopOutcome.accepted:
+                graph.add_loop(i, node, result.T_ref_new, result.covariance, self.kernel)
+                accepted.append(LoopClosure(i, node, result.T_ref_new, result.covariance, result))
+        verified = sum(
+            c.outcome in (LoopOutcome.accepted, LoopOutcome.incompatible) for c in checks
+        )
+        if checks:
+            log.debug(
+                "node %d: %d loop candidates, %d verified, %d accepted",
+                node,
+                len(checks),
+                verified,
+                len(accepted),
+            )
+        return LoopReport(len(checks), verified, tuple(accepted), tuple(checks))
+
+    def candidates(
+        self, graph: PoseGraph2D, node: int, eligible: Eligible | None = None
+    ) -> list[tuple[int, Array, Array, float]]:
+        """(i, T_i_node guess, its covariance, D^2) of the nearest gated candidates.
+
+        seed 003 V-D takes the nodes within a distance threshold; here the threshold is
+        tested statistically: with t the translation of q = (-)x_i (+) x_n and Sigma_t its
+        covariance (in frame i), d = t (1 - r / |t|)^+ is how far the two nodes are beyond
+        the radius r, and i is a candidate when d^T Sigma_t^-1 d <= chi2_2.
+        """
+        if graph is not self._bound_graph:
+            self._sigma2_bound.clear()
+            self._bound_graph = graph
+        ids, poses = graph.pose_array()
+        row = int(np.searchsorted(ids, node))
+        if row >= ids.size or ids[row] != node:
+            graph.pose(node)  # raises the GraphError that says why
+        P_n = graph.marginal_covariance(node)
+        self._sigma2_bound.setdefault(node, _max_eig_xy(P_n))
+        sigma2_n = _max_eig_xy(P_n)
+
+        # Euclidean pre-filter. Cov(p_n - p_i) <= 2 (Sigma_n + Sigma_i) and the gate's D^2
+        # is at least (|t| - r)^2 / lambda_max(Cov), so nodes beyond this bound cannot pass.
+        dist = np.hypot(poses[:, 0] - poses[row, 0], poses[:, 1] - poses[row, 1])
+        mask = np.ones(ids.size, dtype=bool)
+        mask[row] = False
+        if eligible is None:
+            order = graph.nodes
+            k = order.index(node)
+            recent = order[max(0, k - self.skip_recent_nodes) : k]
+            if recent:
+                mask &= ~np.isin(ids, recent)
+        near = np.flatnonzero(mask & (dist <= self.search_radius_m))
+        far = np.flatnonzero(mask & (dist > self.search_radius_m))
+        if far.size:
+            bound = np.array([self._bound(graph, int(i)) for i in ids[far]])
+            reach = self.search_radius_m + np.sqrt(self.chi2_candidate * 2.0 * (sigma2_n + bound))
+            near = np.concatenate((near, far[dist[far] <= reach]))
+        near = near[np.argsort(dist[near], kind="stable")]
+
+        out: list[tuple[int, Array, Array, float]] = []
+        checked = 0
+        for r in near:
+            i = int(ids[r])
+            if eligible is not None and not eligible(i):
+                continue
+            if checked >= self.max_gate_checks or len(out) >= self.max_candidates:
+                break
+            checked += 1
+            T_guess, P_guess = graph.relative(i, node)
+            d2 = self._reduced_translation_d2(T_guess, P_guess)
+            if d2 <= self.chi2_candidate:
+                out.append((i, T_guess, P_guess, d2))
+        return out
+
+    # ------------------------------------------------------------------ helpers
+
+    def _reduced_translation_d2(self, T: Array, P: Array) -> float:
+        """d^T Sigma_t^-1 d with d = t (1 - r/|t|)^+ and Sigma_t the translation covariance.
+
+        P is in local coordinates of T: a perturbation delta moves the translation by
+        R(theta) delta_xy, so Sigma_t = R P_xy R^T in frame i.
+        """
+        t = T[:2]
+        norm = float(np.hypot(t[0], t[1]))
+        if norm <= self.search_radius_m:
+            return 0.0
+        d = t * (1.0 - self.search_radius_m / norm)
+        R = rotation(float(T[2]))
+        S = R @ P[:2, :2] @ R.T
+        return float(d @ np.linalg.solve(S, d))
+
+    def _verify(
+        self,
+        i: int,
+        j: int,
+        T_guess: Array,
+        P_guess: Array,
+        d2_cand: float,
+        result: MatchResult,
+    ) -> LoopCheck:
+        d2 = float("nan")
+        if not result.converged:
+            outcome = LoopOutcome.not_converged
+        elif result.inliers < self.min_inliers:
+            outcome = LoopOutcome.too_few_inliers
+        elif not result.error <= self.max_error_m:
+            outcome = LoopOutcome.error_too_large
+        else:
+            d2 = compatibility_d2(T_guess, P_guess, result.T_ref_new, result.covariance)
+            outcome = (
+                LoopOutcome.accepted if d2 <= self.chi2_compatibility else LoopOutcome.incompatible
+            )
+        return LoopCheck(i, j, T_guess, P_guess, d2_cand, result, d2, outcome)
+
+    def _bound(self, graph: PoseGraph2D, i: int) -> float:
+        b = self._sigma2_bound.get(i)
+        if b is None:  # a node this search has not seen yet (e.g. from a loaded graph)
+            b = _max_eig_xy(graph.marginal_covariance(i))
+            self._sigma2_bound[i] = b
+        return b
+
+
+def compatibility_d2(T_guess: Array, P_guess: Array, T_match: Array, P_match: Array) -> float:
+    """D^2 = xi^T (P_guess + P_match)^-1 xi, xi = Logmap(T_guess^-1 * T_match) [-].
+
+    Both covariances are in GTSAM local coordinates (of T_guess and T_match, which agree
+    to first order when the two are compatible).
+    """
+    xi = gtsam.Pose2.Logmap(to_gtsam(T_guess).between(to_gtsam(T_match)))
+    S = np.asarray(P_guess) + np.asarray(P_match)
+    return float(xi @ np.linalg.solve(S, xi))
+
+
+def make_loop_closer(config: LoopClosureConfig) -> LoopClosureSearch | NoLoopClosure:
+    """The loop closer config describes; NoLoopClosure when disabled."""
+    if not config.enabled:
+        return NoLoopClosure()
+    return LoopClosureSearch(
+        search_radius_m=config.search_radius_m,
+        candidate_confidence=config.candidate_confidence,
+        compatibility_confidence=config.compatibility_confidence,
+        skip_recent_nodes=config.skip_recent_nodes,
+        max_candidates=config.max_candidates,
+        min_inliers=config.min_inliers,
+        max_error_m=config.max_error_m,
+        kernel=RobustKernel(KernelKind(config.robust_kernel), config.robust_k),
+    )
+
+
+def _max_eig_xy(P: Array) -> float:
+    """Largest eigenvalue of the translation block of a (3, 3) covariance [m^2]."""
+    a, b, c = P[0, 0], P[0, 1], P[1, 1]
+    return float(0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b))
