@@ -1,0 +1,10 @@
+"""Benchmark metrics: the relations metric of Kümmerle et al. 2009."""
+
+from slam.eval.relations import (
+    RelationErrors,
+    RelationsScore,
+    evaluate_relations,
+    relation_errors,
+)
+
+__all__ = ["RelationErrors", "RelationsScore", "evaluate_relations", "relation_errors"]
