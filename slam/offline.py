@@ -8,13 +8,13 @@ from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
 from slam.config import SlamConfig
 from slam.io.carmen import LaserRecord
 from slam.io.g2o import G2oEdge, G2oGraph, write_g2o
 from slam.io.tum import write_tum
 from slam.session import Session
-
-import numpy as np
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ def write_outputs(session: Session, summary: RunSummary, out_dir: Path) -> dict[
     grid = session.occupancy_grid()
     g = session.config.grid
     grid.to_pgm_yaml(paths["map_pgm"], paths["map_yaml"], g.occupied_thresh, g.free_thresh)
-    grid.to_png(paths["map_png"])
+    grid.to_png(paths["map_png"], g.occupied_thresh, g.free_thresh)
     paths["summary"].write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
     return paths
 
@@ -92,7 +92,5 @@ def write_outputs(session: Session, summary: RunSummary, out_dir: Path) -> dict[
 def graph_to_g2o(session: Session) -> G2oGraph:
     graph = session.graph
     vertices = {n: p for n, p in graph.poses().items()}
-    edges = [
-        G2oEdge(e.i, e.j, e.measurement, np.linalg.inv(e.covariance)) for e in graph.edges
-    ]
+    edges = [G2oEdge(e.i, e.j, e.measurement, np.linalg.inv(e.covariance)) for e in graph.edges]
     return G2oGraph(vertices, edges)

@@ -313,3 +313,10 @@ def test_export_errors(tmp_path: Path) -> None:
         read_map_yaml(tmp_path / "nokeys.yaml")
     with pytest.raises(ConfigError, match="free_thresh"):
         OccupancyGrid().to_image(occupied_thresh=0.2, free_thresh=0.3)
+
+
+def test_sensor_a_hair_below_a_cell_boundary() -> None:
+    # x - floor(x) == 1.0 in floating point for x = -1e-17: the ray must still be cast
+    grid = OccupancyGrid(resolution_m=0.05)
+    grid.integrate_endpoints(np.array([-1e-19, -1e-19]), np.array([[1.0, 0.0], [0.0, -1.0]]))
+    assert np.isfinite(grid.log_odds).sum() > 30

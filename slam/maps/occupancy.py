@@ -267,7 +267,8 @@ class OccupancyGrid:
         flat_L = self._L.reshape(-1)
         sensor_flat = int(s_idx[1] - self._iy0) * W + int(s_idx[0] - self._ix0)
         # rays relative to the sensor's cell: start in [0, 1)^2, exact integer cell offsets
-        start_rel = s_cell - s_idx
+        # x - floor(x) rounds up to exactly 1.0 for tiny negative x; keep it below 1
+        start_rel = np.minimum(s_cell - s_idx, np.nextafter(1.0, 0.0))
         end_rel = e_cell - s_idx
         miss = self._caster.cells(start_rel, end_rel, W)
         miss += sensor_flat
