@@ -41,7 +41,10 @@ def run_dataset(name: str, out: Path, extra: list[str]) -> tuple[dict, dict]:
     summary = json.loads((run_dir / "summary.json").read_text())
     scored = subprocess.run(
         [*SLAMD, "eval", str(run_dir / "trajectory.tum"), "--relations", str(rel), "--json"],
-        check=True, capture_output=True, text=True, cwd=ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
     )
     return summary, json.loads(scored.stdout)
 
@@ -55,19 +58,23 @@ def print_table(name: str, summary: dict, score: dict) -> None:
     t = TARGETS[name]
     rtf_c = c["data_s"] / c["wall_s"]
     print(f"\n## {name}  ({score['used']} relations used, {score['unmatched']} without a pose)")
-    print(f"| figure | slamd | Cartographer | target |")
+    print("| figure | slamd | Cartographer | target |")
     print("|---|---|---|---|")
     print(
         f"| abs translational error [m] | {score['abs_dt_mean']:.4f} ± {score['abs_dt_std']:.4f}"
         f" | {c['abs_dt_m']:.4f} | <= {t['abs_dt_m']} ({mark(score['abs_dt_mean'] <= t['abs_dt_m'])}) |"
     )
-    print(f"| sq. translational error [m²] | {score['sq_dt_mean']:.5f} ± {score['sq_dt_std']:.5f} | - | |")
+    print(
+        f"| sq. translational error [m²] | {score['sq_dt_mean']:.5f} ± {score['sq_dt_std']:.5f} | - | |"
+    )
     print(
         f"| abs rotational error [deg] | {score['abs_dyaw_mean']:.3f} ± {score['abs_dyaw_std']:.3f}"
         f" | {c['abs_dyaw_deg']:.3f} | <= {t['abs_dyaw_deg']} "
         f"({mark(score['abs_dyaw_mean'] <= t['abs_dyaw_deg'])}) |"
     )
-    print(f"| sq. rotational error [deg²] | {score['sq_dyaw_mean']:.3f} ± {score['sq_dyaw_std']:.3f} | - | |")
+    print(
+        f"| sq. rotational error [deg²] | {score['sq_dyaw_mean']:.3f} ± {score['sq_dyaw_std']:.3f} | - | |"
+    )
     rtf = summary["real_time_factor"]
     print(
         f"| real-time factor | {rtf:.1f}x ({summary['data_duration_s']:.0f} s in "
@@ -87,8 +94,10 @@ def main() -> int:
     ap.add_argument("extra", nargs=argparse.REMAINDER, help="extra `slamd run` options after --")
     args = ap.parse_args()
     extra = [a for a in args.extra if a != "--"]
-    print(f"machine: {platform.node()} {platform.machine()}, {platform.processor() or '?'}; "
-          f"python {platform.python_version()}; extra options: {extra or 'none (defaults)'}")
+    print(
+        f"machine: {platform.node()} {platform.machine()}, {platform.processor() or '?'}; "
+        f"python {platform.python_version()}; extra options: {extra or 'none (defaults)'}"
+    )
     for name in args.datasets:
         summary, score = run_dataset(name, Path(args.out), extra)
         print_table(name, summary, score)

@@ -44,7 +44,7 @@ class MatcherConfig(_Model):
     max_correspondence_m: float = Field(0.5, gt=0, le=10.0)
     min_inliers: int = Field(30, ge=3)
     # pIC: the k nearest reference points examined per new point (ICNN candidates)
-    candidates: int = Field(6, ge=1, le=32)
+    candidates: int = Field(4, ge=1, le=32)
     # ICP variants: reject pairs beyond this many robust sigmas (see slam.matching.icp)
     trim_factor: float = Field(3.0, gt=0)
 

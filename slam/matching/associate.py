@@ -1,0 +1,250 @@
+"""Shared pieces of the matchers: the cached reference model, Jq, convergence, inputs.
+
+The reference of a scan-to-map match is reused for many new scans, so what depends only
+on it (the k-d tree, pIC's Surface) is computed once per Points2D object and kept while
+that object lives (a weak-keyed cache: nothing here keeps a reference alive).
+
+Padding: cKDTree.query marks a missing neighbour (none within distance_upper_bound) with
+index len(reference). Every per-reference array here has one extra row at that index,
+so gathered arrays keep their shape; the miss is masked by its infinite distance.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from slam.errors import SlamError
+from slam.geometry import Array, wrap_angle
+from slam.scan import Points2D
+
+FloatArray = NDArray[np.float64]
+
+# where Surface puts reference points that no gate may accept [m]
+_OUT_OF_REACH_M = 1e9
+# variance along a fitted line: uninformative at the scale of any gate [m^2]
+_ALONG_LINE_VAR_M2 = 1.0
+
+_CACHE: weakref.WeakKeyDictionary[Points2D, ReferenceModel] = weakref.WeakKeyDictionary()
+
+
+class ReferenceModel:
+    """What the matchers need from a reference point set, computed lazily and once.
+
+    Holds no reference to the Points2D itself, so the cache entry dies with it.
+    """
+
+    def __init__(self, reference: Points2D) -> None:
+        self.size = len(reference)
+        self.tree: cKDTree = reference.tree
+        self.xy_pad: FloatArray = np.vstack((reference.xy, np.zeros((1, 2))))
+        self._cov = reference.cov
+        self._normal_radius_m = reference.normal_radius_m
+
+    @cached_property
+    def cov_pad(self) -> FloatArray:
+        """(N + 1, 3) point covariances as (xx, xy, yy) [m^2]; padding row is identity."""
+        c = self._cov
+        out = np.empty((self.size + 1, 3))
+        out[:-1, 0], out[:-1, 1], out[:-1, 2] = c[:, 0, 0], c[:, 0, 1], c[:, 1, 1]
+        out[-1] = (1.0, 0.0, 1.0)
+        return out
+
+    @cached_property
+    def surface(self) -> Surface:
+        """The reference as samples of its local lines, for pIC (see Surface)."""
+        xy = self.xy_pad.copy()
+        cov = self.cov_pad.copy()
+        tangent = np.zeros((self.size + 1, 2))
+        if self.size < 3:
+            return Surface(np.hstack((xy, cov, tangent)))
+        pts = self.xy_pad[:-1]
+        d, idx = self.tree.query(
+            pts, k=min(8, self.size), distance_upper_bound=self._normal_radius_m
+        )
+        w = d <= self._normal_radius_m
+        m = w.sum(axis=1)
+        nb = self.xy_pad[idx]  # a miss gathers the padding row, masked by w
+        mean = (nb * w[..., None]).sum(axis=1) / np.maximum(m, 1)[:, None]
+        dev = (nb - mean[:, None, :]) * w[..., None]
+        s_xx = (dev[..., 0] ** 2).sum(axis=1)
+        s_yy = (dev[..., 1] ** 2).sum(axis=1)
+        s_xy = (dev[..., 0] * dev[..., 1]).sum(axis=1)
+        phi = 0.5 * np.arctan2(2.0 * s_xy, s_xx - s_yy)  # direction of the line
+        t_x, t_y = np.cos(phi), np.sin(phi)
+        n_x, n_y = -t_y, t_x
+        half_sum, half_diff = 0.5 * (s_xx + s_yy), np.hypot(0.5 * (s_xx - s_yy), s_xy)
+        S_tt, S_nn = half_sum + half_diff, half_sum - half_diff  # scatter along / across
+        c = self._cov
+        var_n = n_x * n_x * c[:, 0, 0] + 2.0 * n_x * n_y * c[:, 0, 1] + n_y * n_y * c[:, 1, 1]
+        line = (m >= 3) & (S_tt > 0.0) & (S_nn <= 9.0 * var_n * np.maximum(m - 2, 1))
+        i = np.flatnonzero(line)
+        off = (pts[i, 0] - mean[i, 0]) * n_x[i] + (pts[i, 1] - mean[i, 1]) * n_y[i]
+        xy[i, 0] -= off * n_x[i]
+        xy[i, 1] -= off * n_y[i]
+        cov[i, 0] += _ALONG_LINE_VAR_M2 * t_x[i] * t_x[i]
+        cov[i, 1] += _ALONG_LINE_VAR_M2 * t_x[i] * t_y[i]
+        cov[i, 2] += _ALONG_LINE_VAR_M2 * t_y[i] * t_y[i]
+        tangent[i, 0], tangent[i, 1] = t_x[i], t_y[i]
+        # not a line but with neighbours (corners, curves): the partner lies within about
+        # half the spacing d_1 to the nearest neighbour, in an unknown direction
+        i = np.flatnonzero(~line & (m >= 2))
+        v = d[i, 1] ** 2 / 12.0
+        cov[i, 0] += v
+        cov[i, 2] += v
+        # no neighbour within normal_radius_m (clutter; grazing or distant walls sampled
+        # metres apart): nothing says where its surface lies; moved out of every gate
+        xy[np.flatnonzero(m < 2)] = _OUT_OF_REACH_M
+        xy[-1] = _OUT_OF_REACH_M  # the padding row of a k-d tree miss, likewise
+        return Surface(np.hstack((xy, cov, tangent)))
+
+
+@dataclass(frozen=True)
+class Surface:
+    """The reference seen as samples of its local lines, positions and covariances.
+
+    A scan-to-map reference is a thick, dense cloud: several scans' noisy samples of
+    each wall. Matched point to point, (i) c_i's nearest sample is the one whose noise
+    across the wall happens to follow c_i, so pairs are biased towards the current
+    estimate (pIC creeps, stops early, and its residuals understate the noise), and
+    (ii) the offset along the wall to the nearest sample is discretisation that
+    re-association keeps small whatever the pose: it is not information, yet counted as
+    such it pins the estimate to T_init along corridors and narrows the basin of
+    convergence. So where r_j's neighbourhood is line-like (>= 3 points within
+    normal_radius_m whose scatter across their least-squares line is within 3 sigma of
+    the point noise):
+
+    * xy: r_j is projected onto that line (the choice of a_i no longer follows noise);
+    * cov: P_rj plus 1 m^2 along the line: the position along a wall is uninformative,
+      so such pairs constrain q across the wall only (pIC becomes a point-to-line
+      match there; corners and line ends still pin it along the wall). Across the line
+      P_rj is kept, not the fitted line's smaller sigma^2 / m: the fit is shared by the
+      ~m new points that fall on it, so counting 1/m of its error per pair would count
+      the same reference points m times (eq. (10) would be overconfident; Monte-Carlo
+      NEES ~5.5 instead of ~3.5).
+
+    Points with neighbours but no line (corners, curves) keep r_j, with P_rj plus an
+    isotropic d_1^2 / 12 (d_1: distance to the nearest neighbour). Points with no
+    neighbour within normal_radius_m (clutter, or a grazing wall sampled metres apart,
+    whose point-to-point pairs would invent constraints along the wall) are moved out
+    of reach: no gate accepts them.
+
+    rows: (N + 1, 7) = (x, y, P_xx, P_xy, P_yy, t_x, t_y) [m, m^2, -], packed so that
+    one gather serves a whole k-d tree answer; t is the unit direction of the line (0
+    for points that are not on one). The last row is the padding row of a miss (also
+    out of reach).
+    """
+
+    rows: FloatArray
+
+    @property
+    def xy(self) -> FloatArray:
+        return self.rows[:, :2]
+
+    @property
+    def cov(self) -> FloatArray:
+        return self.rows[:, 2:5]
+
+    @property
+    def tangent(self) -> FloatArray:
+        return self.rows[:, 5:7]
+
+
+def reference_model(reference: Points2D) -> ReferenceModel:
+    """The cached ReferenceModel of this Points2D object (built on first use)."""
+    model = _CACHE.get(reference)
+    if model is None:
+        model = ReferenceModel(reference)
+        _CACHE[reference] = model
+    return model
+
+
+def new_cov_components(new: Points2D) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """P_ni as (xx, xy, yy), each (N,) [m^2]."""
+    return new.cov[:, 0, 0], new.cov[:, 0, 1], new.cov[:, 1, 1]
+
+
+def rotate_cov(
+    theta: float, p_xx: FloatArray, p_xy: FloatArray, p_yy: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Jn P_n Jn^T with Jn = R(theta) (seed 003 eq. 3), as (xx, xy, yy) components."""
+    c, s = np.cos(theta), np.sin(theta)
+    cc, ss, cs = c * c, s * s, c * s
+    r_xx = cc * p_xx - 2.0 * cs * p_xy + ss * p_yy
+    r_xy = cs * (p_xx - p_yy) + (cc - ss) * p_xy
+    r_yy = ss * p_xx + 2.0 * cs * p_xy + cc * p_yy
+    return r_xx, r_xy, r_yy
+
+
+def compound(q: Array, n: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """c_i = q (+) n_i and the theta column (u_i, v_i) of Jq = d(q (+) n_i)/dq.
+
+    n: (N, 2) [m]. Returns c (N, 2), u (N,), v (N,) with (u, v) = (-(R n)_y, (R n)_x).
+    """
+    c, s = np.cos(q[2]), np.sin(q[2])
+    rx = c * n[:, 0] - s * n[:, 1]
+    ry = s * n[:, 0] + c * n[:, 1]
+    ci = np.column_stack((rx + q[0], ry + q[1]))
+    return ci, -ry, rx
+
+
+def step_converged(dq: Array, epsilon_xy_m: float, epsilon_theta_rad: float) -> bool:
+    """The correction of every coordinate is below its epsilon."""
+    return bool(
+        abs(dq[0]) < epsilon_xy_m and abs(dq[1]) < epsilon_xy_m and abs(dq[2]) < epsilon_theta_rad
+    )
+
+
+class Settling:
+    """Decides when an iterative matcher has settled; one per match call.
+
+    Settled after q_k -> q_{k+1}: the correction is below epsilon; or q_{k+1} is within
+    epsilon of an estimate of the last max_cycle iterations, i.e. a few association sets
+    alternate (points on the boundary between two partners) and the iteration cycles
+    among fixed points a fraction of a millimetre apart; then their mean is returned.
+    """
+
+    def __init__(self, epsilon_xy_m: float, epsilon_theta_rad: float, max_cycle: int = 6):
+        self.epsilon_xy_m = epsilon_xy_m
+        self.epsilon_theta_rad = epsilon_theta_rad
+        self.max_cycle = max_cycle
+        self._history: list[Array] = []
+
+    def __call__(self, q_prev: Array, q: Array) -> Array | None:
+        """The final estimate if settled after the step q_prev -> q, else None."""
+        eps_xy, eps_th = self.epsilon_xy_m, self.epsilon_theta_rad
+        self._history.append(q_prev)
+        del self._history[: -self.max_cycle]
+        for back, q_old in enumerate(reversed(self._history)):
+            dq = q - q_old
+            dq[2] = wrap_angle(dq[2])
+            if step_converged(dq, eps_xy, eps_th):
+                if back == 0:
+                    return q
+                cycle = np.array(self._history[-(back + 1) :])
+                mean = cycle.mean(axis=0)
+                mean[2] = cycle[0, 2] + wrap_angle(cycle[:, 2] - cycle[0, 2]).mean()
+                mean[2] = wrap_angle(mean[2])
+                return mean
+        return None
+
+
+def validate_pose_inputs(T_init: ArrayLike, P_init: ArrayLike) -> tuple[Array, Array]:
+    """T_init as a finite (3,) array and P_init as a finite, symmetric (3, 3) array."""
+    T = np.asarray(T_init, dtype=np.float64)
+    P = np.asarray(P_init, dtype=np.float64)
+    if T.shape != (3,) or not np.all(np.isfinite(T)):
+        raise SlamError(f"match: T_init must be a finite (x, y, theta), got shape {T.shape}")
+    if P.shape != (3, 3) or not np.all(np.isfinite(P)):
+        raise SlamError(f"match: P_init must be a finite 3x3 covariance, got shape {P.shape}")
+    return T, 0.5 * (P + P.T)
+
+
+def chi2_2dof(confidence: float) -> float:
+    """chi2_{2, alpha}: the chi-squared quantile of 2 degrees of freedom, -2 ln(1 - alpha)."""
+    return float(-2.0 * np.log1p(-confidence))

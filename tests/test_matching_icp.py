@@ -1,0 +1,119 @@
+"""Point-to-point and point-to-line ICP recover known transforms; covariance of the latter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from synthetic import corridor_world, local_map, room_world, simulate_scan, tangent_error
+
+from slam.geometry import between, compose
+from slam.matching.icp import PointToLineICP, PointToPointICP
+from slam.scan import Points2D
+
+WORLD = room_world()
+T_REF_NEW = np.array([0.3, -0.2, np.deg2rad(8.0)])
+P_INIT = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])  # not used by ICP
+
+
+def _reference_pose(rng: np.random.Generator) -> np.ndarray:
+    return np.array([rng.uniform(2.0, 5.0), rng.uniform(2.5, 5.0), rng.uniform(-np.pi, np.pi)])
+
+
+@pytest.mark.parametrize(
+    ("matcher", "xy_tol_m", "theta_tol_deg"),
+    [
+        # point to point pairs samples of two scans taken 1 degree apart from different
+        # poses; the mismatch biases the rotation by up to ~0.8 degree (seeded worst of 30)
+        (PointToPointICP(max_correspondence_m=1.0), 0.03, 1.0),
+        (PointToLineICP(max_correspondence_m=1.0), 0.02, 0.3),
+    ],
+    ids=["point_to_point", "point_to_line"],
+)
+@pytest.mark.parametrize("seed", range(6))
+def test_recovers_known_transform_from_identity(
+    matcher: PointToPointICP | PointToLineICP, xy_tol_m: float, theta_tol_deg: float, seed: int
+) -> None:
+    """(0.3 m, -0.2 m, 8 deg) from identity with 10 % outliers (max_correspondence 1 m)."""
+    rng = np.random.default_rng(seed)
+    T_world_ref = _reference_pose(rng)
+    ref = simulate_scan(WORLD, T_world_ref, rng).to_points()
+    new = simulate_scan(WORLD, compose(T_world_ref, T_REF_NEW), rng).to_points()
+    r = matcher.match(ref, new, np.zeros(3), P_INIT)
+    e = between(T_REF_NEW, r.T_ref_new)
+    assert r.converged and r.method == matcher.name
+    assert np.hypot(e[0], e[1]) < xy_tol_m
+    assert abs(e[2]) < np.deg2rad(theta_tol_deg)
+    assert r.inliers >= 120  # trimming drops the ~10 % outliers, not the walls
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_point_to_line_against_a_local_map(seed: int) -> None:
+    rng = np.random.default_rng(200 + seed)
+    T_world_ref = _reference_pose(rng)
+    T_ref_new = np.array([0.15, -0.1, np.deg2rad(4.0)])
+    ref = local_map(WORLD, T_world_ref, rng, scans=8)
+    new = simulate_scan(WORLD, compose(T_world_ref, T_ref_new), rng).to_points()
+    T_init = T_ref_new + np.array([0.045, -0.04, np.deg2rad(2.5)])
+    r = PointToLineICP().match(ref, new, T_init, P_INIT)
+    e = between(T_ref_new, r.T_ref_new)
+    assert r.converged
+    assert np.hypot(e[0], e[1]) < 0.015 and abs(e[2]) < np.deg2rad(0.35)
+    assert r.error < 0.06
+
+
+@pytest.mark.parametrize("matcher", [PointToPointICP(), PointToLineICP()], ids=["p2p", "p2l"])
+def test_non_overlapping_scans_do_not_converge(matcher: PointToPointICP | PointToLineICP) -> None:
+    rng = np.random.default_rng(3)
+    ref = simulate_scan(WORLD, (3.0, 3.5, 0.0), rng).to_points()
+    far = Points2D(ref.xy + 50.0, ref.cov)
+    T_init = np.array([0.1, 0.0, 0.0])
+    r = matcher.match(ref, far, T_init, P_INIT)
+    assert not r.converged and r.inliers < 30
+    np.testing.assert_array_equal(r.T_ref_new, T_init)
+    np.testing.assert_array_equal(r.covariance, P_INIT)
+
+
+def test_point_to_line_covariance_is_consistent_with_monte_carlo() -> None:
+    """Mean NEES over 200 fresh-noise scan pairs (10 % outliers) in [1.5, 6]; observed ~4."""
+    rng = np.random.default_rng(2027)
+    T_world_ref = np.array([3.0, 3.5, 0.2])
+    T_ref_new = np.array([0.15, -0.1, np.deg2rad(4.0)])
+    matcher = PointToLineICP()
+    errors, covs = [], []
+    for _ in range(200):
+        ref = simulate_scan(WORLD, T_world_ref, rng).to_points()
+        new = simulate_scan(WORLD, compose(T_world_ref, T_ref_new), rng).to_points()
+        r = matcher.match(ref, new, T_ref_new + rng.normal(0.0, [0.02, 0.02, 0.01]), P_INIT)
+        assert r.converged
+        errors.append(tangent_error(r.T_ref_new, T_ref_new))
+        covs.append(r.covariance)
+    E, P = np.array(errors), np.array(covs)
+    nees = np.einsum("ni,nij,nj->n", E, np.linalg.inv(P), E)
+    assert 1.5 < nees.mean() < 6.0
+
+
+def test_point_to_line_skips_points_without_normals() -> None:
+    """Isolated reference points (NaN normal) are never partners: a lone cluster is ignored."""
+    rng = np.random.default_rng(4)
+    ref = simulate_scan(WORLD, (3.0, 3.5, 0.0), rng, outlier_fraction=0.0).to_points()
+    assert np.isnan(ref.normals[:, 0]).sum() < len(ref)
+    lone = Points2D.isotropic(np.array([[40.0, 40.0], [41.0, 41.0], [42.0, 42.0]]), 0.02)
+    assert np.all(np.isnan(lone.normals[:, 0]))
+    joined = Points2D.concatenate([ref, lone])
+    r = PointToLineICP(min_inliers=3).match(joined, lone, np.zeros(3), P_INIT)
+    assert not r.converged and r.inliers == 0
+
+
+def test_point_to_line_corridor_is_long_along_the_corridor() -> None:
+    rng = np.random.default_rng(9)
+    scanner = dict(n_beams=360, angle_min=-np.pi, angle_increment=np.pi / 180.0)
+    world = corridor_world()
+    T_world_ref = np.array([0.0, 0.2, 0.0])
+    T_ref_new = np.array([0.3, -0.05, 0.02])
+    ref = simulate_scan(world, T_world_ref, rng, outlier_fraction=0.0, **scanner).to_points()
+    new = simulate_scan(
+        world, compose(T_world_ref, T_ref_new), rng, outlier_fraction=0.0, **scanner
+    ).to_points()
+    r = PointToLineICP().match(ref, new, T_ref_new + [0.0, 0.01, 0.005], P_INIT)
+    sigma = np.sqrt(np.diag(r.covariance))
+    assert sigma[0] > 5.0 * sigma[1]

@@ -1,0 +1,183 @@
+"""pIC (seed 003, Algorithm 1) recovers known transforms and reports a consistent covariance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from synthetic import (
+    corridor_world,
+    local_map,
+    room_world,
+    simulate_scan,
+    tangent_error,
+)
+
+from slam.errors import SlamError
+from slam.geometry import between, compose
+from slam.matching.pic import PICMatcher
+from slam.scan import Points2D
+
+WORLD = room_world()
+T_REF_NEW = np.array([0.3, -0.2, np.deg2rad(8.0)])
+# a prior that covers T_REF_NEW from identity (1 sigma ~ the error)
+P_WIDE = np.diag([0.3**2, 0.3**2, np.deg2rad(10.0) ** 2])
+# an odometry-like prior for near-truth starts
+P_ODOM = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])
+XY_TOL_M = 0.02
+THETA_TOL_RAD = np.deg2rad(0.3)
+
+
+def _reference_pose(rng: np.random.Generator) -> np.ndarray:
+    """A random scanner pose inside the room, away from the walls."""
+    return np.array([rng.uniform(2.0, 5.0), rng.uniform(2.5, 5.0), rng.uniform(-np.pi, np.pi)])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_recovers_known_transform_from_identity(seed: int) -> None:
+    """(0.3 m, -0.2 m, 8 deg) from identity, 10 % outliers: within 2 cm and 0.3 deg."""
+    rng = np.random.default_rng(seed)
+    T_world_ref = _reference_pose(rng)
+    ref = simulate_scan(WORLD, T_world_ref, rng).to_points()
+    new = simulate_scan(WORLD, compose(T_world_ref, T_REF_NEW), rng).to_points()
+    r = PICMatcher(max_correspondence_m=1.0).match(ref, new, np.zeros(3), P_WIDE)
+    e = between(T_REF_NEW, r.T_ref_new)
+    assert r.converged and r.method == "pic"
+    assert np.hypot(e[0], e[1]) < XY_TOL_M
+    assert abs(e[2]) < THETA_TOL_RAD
+    assert r.inliers >= 120 and r.error < 0.06  # ~10 % outliers are gated out
+    assert r.iterations < 30
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_initial_error_inside_the_gate_against_a_local_map(seed: int) -> None:
+    """Scan-to-map (the pipeline's case), start 6 cm / 2.5 deg off: within 1 cm, 0.2 deg."""
+    rng = np.random.default_rng(100 + seed)
+    T_world_ref = _reference_pose(rng)
+    T_ref_new = np.array([0.15, -0.1, np.deg2rad(4.0)])
+    ref = local_map(WORLD, T_world_ref, rng, scans=8)
+    new = simulate_scan(WORLD, compose(T_world_ref, T_ref_new), rng).to_points()
+    T_init = T_ref_new + np.array([0.045, -0.04, np.deg2rad(2.5)])
+    r = PICMatcher().match(ref, new, T_init, P_ODOM)
+    e = between(T_ref_new, r.T_ref_new)
+    assert r.converged
+    assert np.hypot(e[0], e[1]) < 0.01
+    assert abs(e[2]) < np.deg2rad(0.2)
+
+
+def test_covariance_reflects_measurements_not_the_prior() -> None:
+    """A 100x wider P_init changes neither the answer nor the reported covariance much."""
+    rng = np.random.default_rng(7)
+    T_world_ref = np.array([3.0, 3.5, 0.2])
+    ref = local_map(WORLD, T_world_ref, rng, scans=8)
+    new = simulate_scan(WORLD, compose(T_world_ref, T_REF_NEW), rng).to_points()
+    T_init = T_REF_NEW + np.array([0.02, 0.01, 0.01])
+    tight = PICMatcher().match(ref, new, T_init, P_ODOM)
+    wide = PICMatcher().match(ref, new, T_init, P_ODOM * 100.0)
+    assert tight.converged and wide.converged
+    assert np.hypot(*(tight.T_ref_new - wide.T_ref_new)[:2]) < 0.003
+    assert abs(tight.T_ref_new[2] - wide.T_ref_new[2]) < np.deg2rad(0.05)
+    np.testing.assert_allclose(np.diag(wide.covariance), np.diag(tight.covariance), rtol=0.3)
+    # and it is much smaller than either prior: the scan pins the pose down
+    assert np.all(np.diag(tight.covariance) < 0.1 * np.diag(P_ODOM))
+
+
+def test_non_overlapping_scans_do_not_converge() -> None:
+    rng = np.random.default_rng(3)
+    ref = simulate_scan(WORLD, (3.0, 3.5, 0.0), rng).to_points()
+    far = Points2D(ref.xy + 50.0, ref.cov)  # nothing within max_correspondence_m
+    T_init = np.array([0.1, 0.0, 0.0])
+    r = PICMatcher().match(ref, far, T_init, P_ODOM)
+    assert not r.converged
+    assert r.inliers < 30
+    np.testing.assert_array_equal(r.T_ref_new, T_init)
+    np.testing.assert_array_equal(r.covariance, P_ODOM)
+    # too few points is reported the same way, not raised
+    tiny = Points2D(ref.xy[:2], ref.cov[:2])
+    assert not PICMatcher().match(ref, tiny, T_init, P_ODOM).converged
+
+
+def test_relative_rotation_across_the_angle_wrap() -> None:
+    """theta near pi: a 360-degree scanner turned half round, start 3 deg across the wrap."""
+    rng = np.random.default_rng(5)
+    scanner = dict(n_beams=360, angle_min=-np.pi, angle_increment=np.pi / 180.0)
+    T_world_ref = np.array([3.0, 3.5, 0.3])
+    T_ref_new = np.array([0.2, 0.1, np.pi - 0.02])
+    ref = simulate_scan(WORLD, T_world_ref, rng, **scanner).to_points()
+    new = simulate_scan(WORLD, compose(T_world_ref, T_ref_new), rng, **scanner).to_points()
+    T_init = np.array([0.22, 0.08, -np.pi + 0.03])  # 0.05 rad away, the other side of pi
+    r = PICMatcher().match(ref, new, T_init, P_ODOM)
+    e = between(T_ref_new, r.T_ref_new)
+    assert r.converged
+    assert -np.pi <= r.T_ref_new[2] < np.pi
+    assert np.hypot(e[0], e[1]) < 0.01 and abs(e[2]) < np.deg2rad(0.2)
+
+
+def test_corridor_covariance_is_long_along_the_corridor() -> None:
+    """Two parallel walls fix y and theta, not x: the covariance says so."""
+    rng = np.random.default_rng(9)
+    world = corridor_world()
+    scanner = dict(n_beams=360, angle_min=-np.pi, angle_increment=np.pi / 180.0)
+    T_world_ref = np.array([0.0, 0.2, 0.0])
+    T_ref_new = np.array([0.3, -0.05, 0.02])
+    ref = simulate_scan(world, T_world_ref, rng, outlier_fraction=0.0, **scanner).to_points()
+    new = simulate_scan(
+        world, compose(T_world_ref, T_ref_new), rng, outlier_fraction=0.0, **scanner
+    ).to_points()
+    r = PICMatcher().match(ref, new, T_ref_new + [0.0, 0.01, 0.005], P_ODOM)
+    sigma = np.sqrt(np.diag(r.covariance))
+    assert sigma[0] > 5.0 * sigma[1]
+    e = between(T_ref_new, r.T_ref_new)
+    assert abs(e[1]) < 0.005 and abs(e[2]) < np.deg2rad(0.2)  # the observable directions
+
+
+def _monte_carlo(make_ref, runs: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Errors xi (GTSAM local coordinates) and reported covariances over fresh-noise runs."""
+    rng = np.random.default_rng(seed)
+    T_world_ref = np.array([3.0, 3.5, 0.2])
+    T_ref_new = np.array([0.15, -0.1, np.deg2rad(4.0)])
+    matcher = PICMatcher()
+    errors, covs = [], []
+    for _ in range(runs):
+        ref = make_ref(rng, T_world_ref)
+        new = simulate_scan(WORLD, compose(T_world_ref, T_ref_new), rng).to_points()
+        T_init = T_ref_new + rng.normal(0.0, [0.02, 0.02, 0.01])
+        r = matcher.match(ref, new, T_init, P_ODOM)
+        assert r.converged
+        errors.append(tangent_error(r.T_ref_new, T_ref_new))
+        covs.append(r.covariance)
+    return np.array(errors), np.array(covs)
+
+
+@pytest.mark.parametrize(
+    ("reference", "runs"),
+    [("scan", 200), ("local_map", 80)],
+)
+def test_covariance_is_consistent_with_monte_carlo(reference: str, runs: int) -> None:
+    """Mean NEES e^T P^-1 e over fresh-noise runs (10 % outliers) lies in [1.5, 6] (ideal 3).
+
+    e = Logmap(T_est^-1 T_true), so this also checks that the covariance is in gtsam's
+    Pose2 tangent coordinates. Observed: ~4.5 scan-to-scan, ~3.1 scan-to-map.
+    """
+
+    def make_ref(rng: np.random.Generator, T_world_ref: np.ndarray) -> Points2D:
+        if reference == "scan":
+            return simulate_scan(WORLD, T_world_ref, rng).to_points()
+        return local_map(WORLD, T_world_ref, rng, scans=8)
+
+    errors, covs = _monte_carlo(make_ref, runs, seed=2026)
+    nees = np.einsum("ni,nij,nj->n", errors, np.linalg.inv(covs), errors)
+    assert 1.5 < nees.mean() < 6.0
+    # unbiased: the mean error is well inside one reported sigma
+    sigma = np.sqrt(np.mean(covs[:, [0, 1, 2], [0, 1, 2]], axis=0))
+    assert np.all(np.abs(errors.mean(axis=0)) < 0.5 * sigma)
+
+
+def test_bad_inputs_raise() -> None:
+    rng = np.random.default_rng(0)
+    ref = simulate_scan(WORLD, (3.0, 3.5, 0.0), rng).to_points()
+    with pytest.raises(SlamError, match="T_init"):
+        PICMatcher().match(ref, ref, np.zeros(2), P_ODOM)
+    with pytest.raises(SlamError, match="P_init"):
+        PICMatcher().match(ref, ref, np.zeros(3), np.eye(2))
+    with pytest.raises(SlamError, match="T_init"):
+        PICMatcher().match(ref, ref, [0.0, np.nan, 0.0], P_ODOM)

@@ -1,0 +1,69 @@
+"""make_matcher builds each method from MatcherConfig; match() is the one-call form."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from synthetic import room_world, simulate_scan
+
+from slam.config import MatcherConfig, MatcherMethod, load_config
+from slam.errors import ConfigError
+from slam.geometry import between, compose
+from slam.matching import MatchResult, make_matcher, match
+from slam.matching.icp import PointToLineICP, PointToPointICP
+from slam.matching.pic import PICMatcher
+
+
+@pytest.mark.parametrize(
+    ("method", "cls"),
+    [
+        (MatcherMethod.pic, PICMatcher),
+        (MatcherMethod.icp, PointToPointICP),
+        (MatcherMethod.icp_point_to_line, PointToLineICP),
+    ],
+)
+def test_make_matcher_builds_each_method_with_the_config_numbers(method, cls) -> None:
+    config = MatcherConfig(
+        method=method, max_iterations=17, max_correspondence_m=0.7, min_inliers=40,
+        epsilon_xy_m=2e-4, epsilon_theta_rad=3e-4,
+    )
+    m = make_matcher(config)
+    assert isinstance(m, cls) and m.name == method.value
+    assert m.max_iterations == 17 and m.max_correspondence_m == 0.7 and m.min_inliers == 40
+    assert m.epsilon_xy_m == 2e-4 and m.epsilon_theta_rad == 3e-4
+
+
+def test_make_matcher_reads_the_pic_and_icp_specific_fields() -> None:
+    pic = make_matcher(MatcherConfig(confidence=0.99, candidates=7))
+    assert isinstance(pic, PICMatcher)
+    assert pic.gate == pytest.approx(-2.0 * np.log(0.01))  # chi2_{2, 0.99} = 9.21
+    assert pic.candidates == 7
+    icp = make_matcher(MatcherConfig(method="icp_point_to_line", trim_factor=2.5))
+    assert icp.trim_factor == 2.5
+    assert isinstance(make_matcher(load_config().matcher), PICMatcher)  # the default
+
+
+@pytest.mark.parametrize("method", [m.value for m in MatcherMethod])
+def test_match_convenience_runs_each_method(method: str) -> None:
+    rng = np.random.default_rng(1)
+    world = room_world()
+    T_world_ref, T_ref_new = np.array([3.0, 3.5, 0.2]), np.array([0.1, -0.05, 0.03])
+    ref = simulate_scan(world, T_world_ref, rng).to_points()
+    new = simulate_scan(world, compose(T_world_ref, T_ref_new), rng).to_points()
+    P_init = np.diag([0.05**2, 0.05**2, 0.03**2])
+    r = match(ref, new, T_ref_new + [0.02, 0.0, 0.01], P_init, method=method, max_iterations=60)
+    assert isinstance(r, MatchResult) and r.method == method and r.converged
+    e = between(T_ref_new, r.T_ref_new)
+    assert np.hypot(e[0], e[1]) < 0.03 and abs(e[2]) < np.deg2rad(1.0)
+    assert r.covariance.shape == (3, 3)
+    assert np.all(np.linalg.eigvalsh(r.covariance) > 0)
+
+
+def test_match_convenience_rejects_bad_settings() -> None:
+    pts = simulate_scan(room_world(), (3.0, 3.5, 0.0), np.random.default_rng(0)).to_points()
+    with pytest.raises(ConfigError, match="method"):
+        match(pts, pts, np.zeros(3), np.eye(3), method="ndt")
+    with pytest.raises(ConfigError, match="max_iterations"):
+        match(pts, pts, np.zeros(3), np.eye(3), max_iterations=0)
+    with pytest.raises(ConfigError, match="no_such_field"):
+        match(pts, pts, np.zeros(3), np.eye(3), no_such_field=1)
