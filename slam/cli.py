@@ -74,10 +74,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="slamd", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """The library's subcommands (``run``, ``eval``); the service adds its own beside them."""
     run = sub.add_parser("run", help="run 2D SLAM on a CARMEN log (.clf, .bz2, .gz)")
     run.add_argument("log", help="CARMEN log file")
     run.add_argument("--out", required=True, help="output directory")
@@ -96,19 +94,25 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--relations", required=True, help="Freiburg benchmark .relations file")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=_cmd_eval)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="slamd", description=__doc__)
+    add_commands(parser.add_subparsers(dest="command", required=True))
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run_command(args: argparse.Namespace) -> int:
+    """Run the chosen subcommand; a SlamError or OSError is printed and gives exit code 1."""
     try:
         return int(args.func(args))
-    except SlamError as exc:
+    except (SlamError, OSError) as exc:
         print(f"slamd: error: {exc}", file=sys.stderr)
         return 1
-    except OSError as exc:
-        print(f"slamd: error: {exc}", file=sys.stderr)
-        return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

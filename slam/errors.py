@@ -38,3 +38,15 @@ class GraphError(SlamError):
 
 class EvaluationError(SlamError):
     """An evaluation cannot be computed (e.g. no relation could be matched)."""
+
+
+class MatchError(SlamError):
+    """A matcher was called with invalid arguments (initial pose, covariance)."""
+
+
+class MapError(SlamError):
+    """A map cannot be built or exported (e.g. nothing was integrated)."""
+
+
+class DataFormatError(SlamError):
+    """Data handed to a writer has the wrong shape or values."""

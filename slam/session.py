@@ -306,7 +306,10 @@ class Session:
         traj = self._trajectory(trajectory_id)
         poses = self.graph.poses()
         out = np.array(
-            [compose(poses[n], off) for n, off in zip(traj.scan_nodes, traj.scan_offsets, strict=True)]
+            [
+                compose(poses[n], off)
+                for n, off in zip(traj.scan_nodes, traj.scan_offsets, strict=True)
+            ]
         ).reshape(-1, 3)
         out[:, 2] = wrap_angle(out[:, 2])
         return np.asarray(traj.scan_stamps, dtype=np.float64), out

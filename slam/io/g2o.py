@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slam.errors import ParseError, SlamError
+from slam.errors import DataFormatError, ParseError
 from slam.geometry import Array
 
 log = logging.getLogger(__name__)
@@ -168,7 +168,7 @@ def write_g2o(path: str | Path, graph: G2oGraph) -> None:
         n_tan = 3 if z.size == 3 else 6
         info = np.asarray(edge.information, dtype=np.float64)
         if info.shape != (n_tan, n_tan):
-            raise SlamError(
+            raise DataFormatError(
                 f"write_g2o: edge {k} ({edge.i}, {edge.j}): information must be "
                 f"({n_tan}, {n_tan}), got {info.shape}"
             )
@@ -183,7 +183,7 @@ def _tag_for(size: int, tag2: str, tag3: str, what: str) -> str:
         return tag2
     if size == 7:
         return tag3
-    raise SlamError(
+    raise DataFormatError(
         f"write_g2o: {what}: expected 3 (x, y, theta) or 7 (x, y, z, qx, qy, qz, qw) values, "
         f"got {size}"
     )

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
-from slam.errors import ParseError, SlamError
+from slam.errors import DataFormatError, ParseError
 from slam.geometry import Array, quaternion_to_yaw, yaw_to_quaternion
 
 _FIELDS = 8
@@ -47,9 +47,9 @@ def write_tum(path: str | Path, stamps: ArrayLike, poses: ArrayLike) -> None:
     stamps_arr = np.asarray(stamps, dtype=np.float64)
     poses_arr = np.asarray(poses, dtype=np.float64)
     if stamps_arr.ndim != 1:
-        raise SlamError(f"write_tum: stamps must have shape (N,), got {stamps_arr.shape}")
+        raise DataFormatError(f"write_tum: stamps must have shape (N,), got {stamps_arr.shape}")
     if poses_arr.shape != (stamps_arr.shape[0], 3):
-        raise SlamError(
+        raise DataFormatError(
             f"write_tum: poses must have shape ({stamps_arr.shape[0]}, 3) to match the stamps, "
             f"got {poses_arr.shape}"
         )

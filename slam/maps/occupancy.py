@@ -37,7 +37,7 @@ import yaml
 from numpy.typing import ArrayLike, NDArray
 
 from slam.config import GridConfig
-from slam.errors import ConfigError, ParseError, ScanError, SlamError
+from slam.errors import ConfigError, MapError, ParseError, ScanError
 from slam.geometry import Array
 from slam.scan import LaserScan
 
@@ -359,7 +359,7 @@ class OccupancyGrid:
 
     def _exportable_image(self, occupied_thresh: float, free_thresh: float) -> NDArray[np.uint8]:
         if self._L.size == 0:
-            raise SlamError("grid: nothing to export, no beam was integrated")
+            raise MapError("grid: nothing to export, no beam was integrated")
         return self.to_image(occupied_thresh, free_thresh)
 
 

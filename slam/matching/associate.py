@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from slam.errors import SlamError
+from slam.errors import MatchError
 from slam.geometry import Array, wrap_angle
 from slam.scan import Points2D
 
@@ -239,9 +239,9 @@ def validate_pose_inputs(T_init: ArrayLike, P_init: ArrayLike) -> tuple[Array, A
     T = np.asarray(T_init, dtype=np.float64)
     P = np.asarray(P_init, dtype=np.float64)
     if T.shape != (3,) or not np.all(np.isfinite(T)):
-        raise SlamError(f"match: T_init must be a finite (x, y, theta), got shape {T.shape}")
+        raise MatchError(f"match: T_init must be a finite (x, y, theta), got shape {T.shape}")
     if P.shape != (3, 3) or not np.all(np.isfinite(P)):
-        raise SlamError(f"match: P_init must be a finite 3x3 covariance, got shape {P.shape}")
+        raise MatchError(f"match: P_init must be a finite 3x3 covariance, got shape {P.shape}")
     return T, 0.5 * (P + P.T)
 
 
