@@ -89,6 +89,15 @@ class LoopClosureConfig(_Model):
     max_error_m: float = Field(0.08, gt=0)
     robust_kernel: str = Field("cauchy", pattern="^(huber|cauchy|none)$")
     robust_k: float = Field(1.0, gt=0)
+    # correlative search for the loops the gated local search cannot close (large drift):
+    # every global_every_nodes nodes without a local loop, the nearest eligible nodes
+    # within global_radius_m are searched exhaustively in a window around the estimate
+    global_every_nodes: int = Field(3, ge=0, description="0 disables the global search")
+    global_radius_m: float = Field(5.0, gt=0)
+    global_max_candidates: int = Field(2, ge=1, le=20)
+    global_linear_window_m: float = Field(3.0, gt=0, le=20.0)
+    global_angular_window_deg: float = Field(20.0, gt=0, le=180.0)
+    global_min_score: float = Field(0.55, gt=0, lt=1)
 
 
 class GridConfig(_Model):

@@ -15,6 +15,12 @@ For a new node n the search
 4. adds each accepted loop to the graph behind a robust kernel. The caller runs
    ``graph.update()`` afterwards.
 
+The gate trusts the graph's covariance, and the local match converges only near the
+guess. After a long corridor the drift can exceed both, so a ``GlobalSearch`` adds, for
+nodes that closed no loop, an exhaustive correlative search in a fixed window around the
+estimate (slam.matching.correlative); its result is accepted on its own evidence (score,
+no ambiguity, refined match verified), not on compatibility with the drifted guess.
+
 ``NoLoopClosure`` has the same interface and never proposes anything.
 """
 
@@ -32,7 +38,8 @@ from scipy.stats import chi2
 
 from slam.config import LoopClosureConfig
 from slam.errors import ConfigError
-from slam.geometry import Array, rotation, to_gtsam
+from slam.geometry import Array, between, rotation, to_gtsam
+from slam.matching.correlative import CorrelativeMatcher
 from slam.pose_graph import DEFAULT_LOOP_KERNEL, KernelKind, PoseGraph2D, RobustKernel
 from slam.scan import Points2D
 
@@ -42,6 +49,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "GlobalSearch",
     "LoopCheck",
     "LoopClosure",
     "LoopClosureSearch",
@@ -123,6 +131,23 @@ class NoLoopClosure:
         return LoopReport(0, 0, ())
 
 
+@dataclass(frozen=True)
+class GlobalSearch:
+    """The correlative search for loops beyond the gate (see the module docstring).
+
+    every_nodes: run for every every_nodes-th node that closed no local loop.
+    radius_m: eligible nodes this close to the new one (current estimate) are candidates.
+    max_candidates: nearest first, at least radius_m / 2 apart from each other.
+    """
+
+    every_nodes: int = 3
+    radius_m: float = 5.0
+    max_candidates: int = 2
+    linear_window_m: float = 3.0
+    angular_window_rad: float = float(np.deg2rad(20.0))
+    min_score: float = 0.55
+
+
 class LoopClosureSearch:
     """Propose, match, verify and add loop closures for a new node.
 
@@ -149,6 +174,7 @@ class LoopClosureSearch:
         max_error_m: float = 0.08,
         kernel: RobustKernel = DEFAULT_LOOP_KERNEL,
         max_gate_checks: int = 20,
+        global_search: GlobalSearch | None = None,
     ) -> None:
         if search_radius_m <= 0 or max_error_m <= 0:
             raise ConfigError("loop_closure: search_radius_m and max_error_m must be > 0")
@@ -170,6 +196,8 @@ class LoopClosureSearch:
         self.max_error_m = float(max_error_m)
         self.kernel = kernel
         self.max_gate_checks = int(max_gate_checks)
+        self.global_search = global_search
+        self._nodes_without_loop = 0
         self.chi2_candidate = float(chi2.ppf(candidate_confidence, 2))
         self.chi2_compatibility = float(chi2.ppf(compatibility_confidence, 3))
         # largest eigenvalue of each node's translation marginal when it was first seen:
@@ -205,6 +233,18 @@ class LoopClosureSearch:
             if check.outcome is LoopOutcome.accepted:
                 graph.add_loop(i, node, result.T_ref_new, result.covariance, self.kernel)
                 accepted.append(LoopClosure(i, node, result.T_ref_new, result.covariance, result))
+        if not accepted and self.global_search is not None:
+            self._nodes_without_loop += 1
+            if self._nodes_without_loop >= self.global_search.every_nodes:
+                self._nodes_without_loop = 0
+                for check in self._search_globally(
+                    graph, node, reference_points, new_points, matcher, eligible
+                ):
+                    checks.append(check)
+                    if check.outcome is LoopOutcome.accepted:
+                        m = check.match
+                        graph.add_loop(check.i, node, m.T_ref_new, m.covariance, self.kernel)
+                        accepted.append(LoopClosure(check.i, node, m.T_ref_new, m.covariance, m))
         verified = sum(
             c.outcome in (LoopOutcome.accepted, LoopOutcome.incompatible) for c in checks
         )
@@ -273,6 +313,43 @@ class LoopClosureSearch:
                 out.append((i, T_guess, P_guess, d2))
         return out
 
+    def _search_globally(
+        self,
+        graph: PoseGraph2D,
+        node: int,
+        reference_points: ReferencePoints,
+        new_points: Points2D,
+        matcher: Matcher,
+        eligible: Eligible | None,
+    ) -> list[LoopCheck]:
+        """Correlative search against the nearest eligible nodes, by Euclidean distance."""
+        g = self.global_search
+        assert g is not None
+        ids, poses = graph.pose_array()
+        row = int(np.searchsorted(ids, node))
+        dist = np.hypot(poses[:, 0] - poses[row, 0], poses[:, 1] - poses[row, 1])
+        correlative = CorrelativeMatcher(
+            matcher, g.linear_window_m, g.angular_window_rad, min_score=g.min_score
+        )
+        chosen: list[int] = []
+        checks: list[LoopCheck] = []
+        for r in np.argsort(dist, kind="stable"):
+            if dist[r] > g.radius_m or len(chosen) >= g.max_candidates:
+                break
+            i = int(ids[r])
+            if i == node or (eligible is not None and not eligible(i)):
+                continue
+            if eligible is None and i in graph.nodes[-self.skip_recent_nodes - 1 :]:
+                continue
+            if any(np.hypot(*(poses[r, :2] - graph.pose(c)[:2])) < g.radius_m / 2 for c in chosen):
+                continue
+            chosen.append(i)
+            T_guess = between(poses[r], poses[row])
+            P_guess = np.diag([g.linear_window_m**2, g.linear_window_m**2, g.angular_window_rad**2])
+            result = correlative.match(reference_points(i), new_points, T_guess, P_guess)
+            checks.append(self._verify(i, node, T_guess, P_guess, float("nan"), result, gate=False))
+        return checks
+
     # ------------------------------------------------------------------ helpers
 
     def _reduced_translation_d2(self, T: Array, P: Array) -> float:
@@ -298,7 +375,9 @@ class LoopClosureSearch:
         P_guess: Array,
         d2_cand: float,
         result: MatchResult,
+        gate: bool = True,
     ) -> LoopCheck:
+        """Verify a match; with gate=False it needs no compatibility with the guess."""
         d2 = float("nan")
         if not result.converged:
             outcome = LoopOutcome.not_converged
@@ -306,6 +385,8 @@ class LoopClosureSearch:
             outcome = LoopOutcome.too_few_inliers
         elif not result.error <= self.max_error_m:
             outcome = LoopOutcome.error_too_large
+        elif not gate:
+            outcome = LoopOutcome.accepted
         else:
             d2 = compatibility_d2(T_guess, P_guess, result.T_ref_new, result.covariance)
             outcome = (
@@ -345,6 +426,16 @@ def make_loop_closer(config: LoopClosureConfig) -> LoopClosureSearch | NoLoopClo
         min_inliers=config.min_inliers,
         max_error_m=config.max_error_m,
         kernel=RobustKernel(KernelKind(config.robust_kernel), config.robust_k),
+        global_search=None
+        if config.global_every_nodes == 0
+        else GlobalSearch(
+            every_nodes=config.global_every_nodes,
+            radius_m=config.global_radius_m,
+            max_candidates=config.global_max_candidates,
+            linear_window_m=config.global_linear_window_m,
+            angular_window_rad=float(np.deg2rad(config.global_angular_window_deg)),
+            min_score=config.global_min_score,
+        ),
     )
 
 

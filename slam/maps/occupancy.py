@@ -26,11 +26,13 @@ pixel.
 
 from __future__ import annotations
 
+import io
 import logging
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import yaml
@@ -335,9 +337,17 @@ class OccupancyGrid:
             )
         pgm_path, yaml_path = Path(pgm_path), Path(yaml_path)
         _write_pgm(pgm_path, image)
+        image_name = _relative_image_path(pgm_path, yaml_path)
+        yaml_path.write_text(self.yaml_text(image_name, occupied_thresh, free_thresh))
+
+    def yaml_text(
+        self, image: str, occupied_thresh: float = 0.65, free_thresh: float = 0.196
+    ) -> str:
+        """The map_server YAML of ``to_pgm_yaml`` for an image file named ``image``."""
+        self._exportable_image(occupied_thresh, free_thresh)  # same checks as the image
         origin = self.origin_xy
         meta = {
-            "image": _relative_image_path(pgm_path, yaml_path),
+            "image": image,
             "resolution": self.resolution_m,
             "origin": [float(origin[0]), float(origin[1]), 0.0],
             "negate": 0,
@@ -345,16 +355,30 @@ class OccupancyGrid:
             "free_thresh": float(free_thresh),
             "mode": "trinary",
         }
-        yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False, default_flow_style=None))
+        return yaml.safe_dump(meta, sort_keys=False, default_flow_style=None)
+
+    def pgm_bytes(self, occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> bytes:
+        """The binary PGM of ``to_pgm_yaml``, in memory."""
+        return _pgm_bytes(self._exportable_image(occupied_thresh, free_thresh))
+
+    def png_bytes(self, occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> bytes:
+        """The PNG of ``to_png``, in memory."""
+        buffer = io.BytesIO()
+        self.to_png(buffer, occupied_thresh, free_thresh)
+        return buffer.getvalue()
 
     def to_png(
-        self, path: str | Path, occupied_thresh: float = 0.65, free_thresh: float = 0.196
+        self,
+        path: str | Path | BinaryIO,
+        occupied_thresh: float = 0.65,
+        free_thresh: float = 0.196,
     ) -> None:
         """Write the trinary image (as in the PGM, row 0 = top) as an 8-bit greyscale PNG."""
         from PIL import Image
 
+        target = path if hasattr(path, "write") else Path(path)  # type: ignore[arg-type]
         Image.fromarray(self._exportable_image(occupied_thresh, free_thresh), mode="L").save(
-            Path(path), format="PNG"
+            target, format="PNG"
         )
 
     def _exportable_image(self, occupied_thresh: float, free_thresh: float) -> NDArray[np.uint8]:
@@ -562,10 +586,13 @@ def read_map_yaml(yaml_path: str | Path) -> MapImage:
 
 
 def _write_pgm(path: Path, image: NDArray[np.uint8]) -> None:
+    path.write_bytes(_pgm_bytes(image))
+
+
+def _pgm_bytes(image: NDArray[np.uint8]) -> bytes:
     H, W = image.shape
-    with open(path, "wb") as stream:
-        stream.write(f"P5\n# slamd occupancy grid\n{W} {H}\n255\n".encode("ascii"))
-        stream.write(np.ascontiguousarray(image, dtype=np.uint8).tobytes())
+    header = f"P5\n# slamd occupancy grid\n{W} {H}\n255\n".encode("ascii")
+    return header + np.ascontiguousarray(image, dtype=np.uint8).tobytes()
 
 
 def _read_pgm(path: Path) -> NDArray[np.uint8]:

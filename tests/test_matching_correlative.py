@@ -1,0 +1,53 @@
+"""Correlative search: recovers loop closures far beyond the local matchers' basin."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slam.config import MatcherConfig
+from slam.geometry import between
+from slam.matching import make_matcher
+from slam.matching.correlative import CorrelativeMatcher
+from synthetic import corridor_world, room_world, simulate_scan
+
+T_REF = np.array([6.0, 4.0, 0.3])
+T_NEW = np.array([6.4, 3.7, 0.55])
+
+
+def correlative() -> CorrelativeMatcher:
+    return CorrelativeMatcher(make_matcher(MatcherConfig()), linear_window_m=3.0)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_recovers_a_transform_metres_and_degrees_off(seed):
+    rng = np.random.default_rng(seed)
+    world = room_world()
+    reference = simulate_scan(world, T_REF, rng).to_points()
+    new = simulate_scan(world, T_NEW, rng).to_points()
+    truth = between(T_REF, T_NEW)
+    guess = truth + np.array([1.6, -1.2, np.deg2rad(12.0)])
+    result = correlative().match(reference, new, guess, np.diag([1.0, 1.0, 0.1]))
+    assert result.converged
+    assert np.hypot(*(result.T_ref_new[:2] - truth[:2])) < 0.03
+    assert abs(result.T_ref_new[2] - truth[2]) < np.deg2rad(0.5)
+    # the local matcher alone cannot get there from this guess
+    local = make_matcher(MatcherConfig()).match(reference, new, guess, np.diag([1.0, 1.0, 0.1]))
+    assert not local.converged or np.hypot(*(local.T_ref_new[:2] - truth[:2])) > 0.2
+
+
+def test_an_endless_corridor_is_ambiguous():
+    rng = np.random.default_rng(7)
+    world = corridor_world(length_m=200.0)
+    reference = simulate_scan(world, np.array([0.0, 0.0, 0.0]), rng).to_points()
+    new = simulate_scan(world, np.array([0.8, 0.1, 0.02]), rng).to_points()
+    result = correlative().match(reference, new, np.zeros(3), np.eye(3))
+    assert not result.converged
+
+
+def test_a_different_place_scores_too_low():
+    rng = np.random.default_rng(8)
+    room = room_world()
+    reference = simulate_scan(room, T_REF, rng).to_points()
+    new = simulate_scan(corridor_world(), np.zeros(3), rng).to_points()
+    assert not correlative().match(reference, new, np.zeros(3), np.eye(3)).converged
