@@ -223,28 +223,30 @@ class LoopClosureSearch:
         may close a loop with ``node``; when given it replaces the skip_recent_nodes rule.
         Accepted loops are added with graph.add_loop; call graph.update() afterwards.
         """
-        candidates = self.candidates(graph, node, eligible)
-        checks: list[LoopCheck] = []
-        accepted: list[LoopClosure] = []
-        for i, T_guess, P_guess, d2_cand in candidates:
-            result = matcher.match(reference_points(i), new_points, T_guess, P_guess)
-            check = self._verify(i, node, T_guess, P_guess, d2_cand, result)
-            checks.append(check)
-            if check.outcome is LoopOutcome.accepted:
-                graph.add_loop(i, node, result.T_ref_new, result.covariance, self.kernel)
-                accepted.append(LoopClosure(i, node, result.T_ref_new, result.covariance, result))
-        if not accepted and self.global_search is not None:
+        checks = [
+            self._verify(
+                i,
+                node,
+                T_guess,
+                P_guess,
+                d2_cand,
+                matcher.match(reference_points(i), new_points, T_guess, P_guess),
+            )
+            for i, T_guess, P_guess, d2_cand in self.candidates(graph, node, eligible)
+        ]
+        if self.global_search is not None and not _any_accepted(checks):
             self._nodes_without_loop += 1
             if self._nodes_without_loop >= self.global_search.every_nodes:
                 self._nodes_without_loop = 0
-                for check in self._search_globally(
+                checks += self._search_globally(
                     graph, node, reference_points, new_points, matcher, eligible
-                ):
-                    checks.append(check)
-                    if check.outcome is LoopOutcome.accepted:
-                        m = check.match
-                        graph.add_loop(check.i, node, m.T_ref_new, m.covariance, self.kernel)
-                        accepted.append(LoopClosure(check.i, node, m.T_ref_new, m.covariance, m))
+                )
+        accepted: list[LoopClosure] = []
+        for c in checks:
+            if c.outcome is LoopOutcome.accepted:
+                m = c.match
+                graph.add_loop(c.i, node, m.T_ref_new, m.covariance, self.kernel)
+                accepted.append(LoopClosure(c.i, node, m.T_ref_new, m.covariance, m))
         verified = sum(
             c.outcome in (LoopOutcome.accepted, LoopOutcome.incompatible) for c in checks
         )
@@ -400,6 +402,10 @@ class LoopClosureSearch:
             b = _max_eig_xy(graph.marginal_covariance(i))
             self._sigma2_bound[i] = b
         return b
+
+
+def _any_accepted(checks: list[LoopCheck]) -> bool:
+    return any(c.outcome is LoopOutcome.accepted for c in checks)
 
 
 def compatibility_d2(T_guess: Array, P_guess: Array, T_match: Array, P_match: Array) -> float:
