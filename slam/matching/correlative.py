@@ -82,9 +82,10 @@ class CorrelativeMatcher:
         fine = self._field(reference)
         coarse = _coarsen(fine, self.coarse_factor)
         r = float(np.percentile(np.hypot(xy[:, 0], xy[:, 1]), 95))
+        # the coarse cells are 4x larger: half the points tell them apart as well
         hyps = self._search(
             coarse,
-            xy,
+            xy[::2],
             T_init,
             self.linear_window_m,
             self.angular_window_rad,
@@ -118,7 +119,7 @@ class CorrelativeMatcher:
         occupied = np.zeros(tuple(shape), dtype=bool)
         occupied[idx[:, 0], idx[:, 1]] = True
         d = distance_transform_edt(~occupied) * res
-        return _Field(np.exp(-0.5 * (d / self.sigma_m) ** 2), origin, res)
+        return _Field(np.exp(-0.5 * (d / self.sigma_m) ** 2).astype(np.float32), origin, res)
 
     def _search(
         self,
@@ -136,21 +137,20 @@ class CorrelativeMatcher:
         offsets = np.arange(-n, n + 1)
         k = max(1, int(np.ceil(angular_rad / angular_step_rad)))
         thetas = T_center[2] + angular_step_rad * np.arange(-k, k + 1)
-        W, H = field.L.shape
+        # zeros 2n wide around the field: a point outside it, clipped into the margin,
+        # reads zeros at every offset, and no index leaves the array
+        L = np.pad(field.L, 2 * n)
+        flat, stride = L.ravel(), L.shape[1]
+        lo, hi = n, np.array(L.shape) - n - 1
         far_cells = self.ambiguity_distance_m / res
         out: list[tuple[float, Array, float]] = []
         for theta in thetas:
             p = xy @ rotation(float(theta)).T + T_center[:2] - field.origin
-            c = np.floor(p / res).astype(np.intp)  # (N, 2) cells at zero offset
-            ix = c[:, 0, None] + offsets[None, :]  # (N, M)
-            iy = c[:, 1, None] + offsets[None, :]
-            vx = (ix >= 0) & (ix < W)
-            vy = (iy >= 0) & (iy < H)
-            ix, iy = np.clip(ix, 0, W - 1), np.clip(iy, 0, H - 1)
-            # score[a, b] = mean_i L[ix[i, a], iy[i, b]] over points inside the field
-            vals = field.L[ix[:, :, None], iy[:, None, :]]
-            vals *= vx[:, :, None] & vy[:, None, :]
-            score = vals.mean(axis=0)
+            c = np.clip(np.floor(p / res).astype(np.intp) + 2 * n, lo, hi)  # (N, 2)
+            ix = (c[:, 0, None] + offsets) * stride  # (N, M)
+            iy = c[:, 1, None] + offsets
+            # score[a, b] = mean_i L[x_i + a, y_i + b]
+            score = flat[ix[:, :, None] + iy[:, None, :]].mean(axis=0)
             a, b = np.unravel_index(int(np.argmax(score)), score.shape)
             T = np.array([T_center[0] + offsets[a] * res, T_center[1] + offsets[b] * res, theta])
             out.append((float(score[a, b]), T, _second_peak(score, a, b, far_cells)))
