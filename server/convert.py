@@ -1,0 +1,165 @@
+"""Conversions between the API's bodies and the library's types.
+
+Requests become library values here (``laser_scan`` runs every check LaserScan makes and
+names the offending field); library results become reply models.
+"""
+
+from __future__ import annotations
+
+import re
+import tempfile
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from server.errors import InvalidField, Loc
+from server.schemas import (
+    Graph,
+    GraphEdge,
+    GraphNode,
+    LoopClosureInfo,
+    MatchSummary,
+    Pose2D,
+    ScanIn,
+    ScanReply,
+)
+from slam.config import SlamConfig
+from slam.errors import ScanError
+from slam.geometry import Array
+from slam.io.tum import write_tum
+from slam.matching import MatchResult
+from slam.scan import LaserScan
+from slam.session import ScanUpdate, Session
+
+_SCAN_FIELDS = re.compile(
+    r"\b(angle_min|angle_increment|ranges|intensities|range_min|range_max|stamp)\b"
+)
+
+
+def laser_scan(body: ScanIn, loc: Loc = ("body",)) -> LaserScan:
+    """The library's LaserScan of a request; a ScanError becomes a 422 naming its field."""
+    s = body.scan
+    ranges = np.array([np.nan if r is None else r for r in s.ranges], dtype=np.float64)
+    intensities = None if s.intensities is None else np.asarray(s.intensities, dtype=np.float64)
+    try:
+        return LaserScan(
+            stamp=body.stamp,
+            angle_min=s.angle_min,
+            angle_increment=s.angle_increment,
+            ranges=ranges,
+            range_min=s.range_min,
+            range_max=s.range_max,
+            intensities=intensities,
+        )
+    except ScanError as exc:
+        # the library's messages start with (or name) the field they are about
+        m = _SCAN_FIELDS.search(str(exc))
+        field = m.group(1) if m else None
+        where: Loc = (
+            loc if field is None else loc + (("stamp",) if field == "stamp" else ("scan", field))
+        )
+        raise InvalidField(where, str(exc), "scan_error") from exc
+
+
+def odometry(body: ScanIn) -> Array:
+    o = body.odometry
+    return np.array([o.x, o.y, o.theta], dtype=np.float64)
+
+
+def laser_offset(body: ScanIn) -> Array:
+    o = body.laser_offset
+    return np.array([o.x, o.y, o.theta], dtype=np.float64)
+
+
+def pose(T: Array) -> Pose2D:
+    return Pose2D(x=float(T[0]), y=float(T[1]), theta=float(T[2]))
+
+
+def matrix(P: Array) -> list[list[float]] | None:
+    """A 3x3 as nested lists, or None where any entry is not finite."""
+    P = np.asarray(P, dtype=np.float64)
+    return [[float(v) for v in row] for row in P] if np.all(np.isfinite(P)) else None
+
+
+def match_usable(result: MatchResult, config: SlamConfig) -> bool:
+    """Whether the session used the match rather than odometry (as slam.session does)."""
+    return result.converged and result.inliers >= config.matcher.min_inliers
+
+
+def scan_covariance(session: Session, update: ScanUpdate) -> Array | None:
+    """Covariance (3, 3) of the scan's pose, GTSAM tangent order.
+
+    A keyframe has its node's marginal. A folded scan sits at T = T_kf (+) D with D the
+    match result, so to first order P = Ad(D^-1) P_kf Ad(D^-1)^T + P_D (the right
+    perturbation of T_kf moved through D). Without a usable match it is unknown.
+    """
+    P_kf = session.graph.marginal_covariance(update.node_id)
+    if update.is_keyframe:
+        return P_kf
+    m = update.match
+    if m is None or not match_usable(m, session.config):
+        return None
+    D = gtsam.Pose2(*(float(v) for v in m.T_ref_new))
+    Ad = np.asarray(D.inverse().AdjointMap(), dtype=np.float64)
+    P = Ad @ P_kf @ Ad.T + m.covariance
+    return 0.5 * (P + P.T)
+
+
+def scan_reply(session: Session, seq: int, update: ScanUpdate) -> ScanReply:
+    m = update.match
+    match = None
+    if m is not None:
+        match = MatchSummary(
+            method=m.method,
+            converged=m.converged,
+            used=match_usable(m, session.config),
+            iterations=m.iterations,
+            inliers=m.inliers,
+            error_m=float(m.error) if np.isfinite(m.error) else -1.0,
+            covariance=matrix(m.covariance),
+        )
+    P = scan_covariance(session, update)
+    return ScanReply(
+        seq=seq,
+        node_id=update.node_id,
+        keyframe=update.is_keyframe,
+        pose=pose(update.pose),
+        covariance=None if P is None else matrix(P),
+        match=match,
+        loop_closures=[
+            LoopClosureInfo(from_node=lc.i, to_node=lc.j, pose=pose(lc.T_i_j))
+            for lc in update.loop_closures
+        ],
+    )
+
+
+def graph(session: Session, node_trajectory: dict[int, int]) -> Graph:
+    g = session.graph
+    poses = g.poses()
+    chi2 = g.edge_errors()
+    nodes = [
+        GraphNode(id=n, trajectory=node_trajectory[n], pose=pose(poses[n]))
+        for n in g.nodes
+        if n in poses
+    ]
+    edges = [
+        GraphEdge(
+            from_=e.i,
+            to=e.j,
+            kind=e.kind,
+            measurement=pose(e.measurement),
+            covariance=[[float(v) for v in row] for row in e.covariance],  # finite: checked
+            residual=float(r),
+        )
+        for e, r in zip(g.edges, chi2, strict=True)
+    ]
+    return Graph(nodes=nodes, edges=edges)
+
+
+def tum_text(stamps: Array, poses: Array) -> str:
+    """The TUM text write_tum produces (the library writes files only)."""
+    with tempfile.TemporaryDirectory(prefix="slamd-tum-") as tmp:
+        path = Path(tmp) / "trajectory.tum"
+        write_tum(path, stamps, poses)
+        return path.read_text(encoding="ascii")

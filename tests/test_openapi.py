@@ -1,0 +1,73 @@
+"""openapi/openapi.json is the app's document: `slamd openapi > openapi/openapi.json`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from server.app import create_app, openapi_json
+from server.cli import main
+from server.settings import Settings
+
+COMMITTED = Path(__file__).parent.parent / "openapi" / "openapi.json"
+
+OPERATIONS = {
+    ("post", "/maps"): "create_map",
+    ("get", "/maps"): "list_maps",
+    ("get", "/maps/{map_name}"): "get_map",
+    ("delete", "/maps/{map_name}"): "delete_map",
+    ("get", "/maps/{map_name}/export"): "export_map",
+    ("post", "/maps:import"): "import_map",
+    ("post", "/maps/{map_name}/trajectories"): "start_trajectory",
+    ("get", "/maps/{map_name}/trajectories"): "list_trajectories",
+    ("get", "/maps/{map_name}/trajectories/{trajectory_id}"): "get_trajectory",
+    ("post", "/maps/{map_name}/trajectories/{trajectory_id}/finish"): "finish_trajectory",
+    ("post", "/maps/{map_name}/trajectories/{trajectory_id}/scans"): "add_scan",
+    ("post", "/maps/{map_name}/trajectories/{trajectory_id}/scans:batch"): "add_scans_batch",
+    ("get", "/maps/{map_name}/poses"): "get_poses",
+    ("get", "/maps/{map_name}/trajectories/{trajectory_id}/poses.tum"): "get_trajectory_tum",
+    ("get", "/maps/{map_name}/graph"): "get_graph",
+    ("get", "/maps/{map_name}/map.png"): "get_map_png",
+    ("get", "/maps/{map_name}/map.pgm"): "get_map_pgm",
+    ("get", "/maps/{map_name}/map.yaml"): "get_map_yaml",
+    ("post", "/maps/{map_name}/optimize"): "optimize_map",
+    ("get", "/maps/{map_name}/events"): "stream_events",
+    ("get", "/healthz"): "get_health",
+    ("get", "/metrics"): "get_metrics",
+}
+
+
+def test_the_committed_document_is_the_apps(tmp_path):
+    app = create_app(Settings(data_dir=tmp_path))
+    assert COMMITTED.read_text() == openapi_json(app), (
+        "openapi/openapi.json is out of date: run `slamd openapi > openapi/openapi.json`"
+    )
+
+
+def test_slamd_openapi_prints_it(capsys):
+    assert main(["openapi"]) == 0
+    assert capsys.readouterr().out == COMMITTED.read_text()
+
+
+def test_operations_and_schemas_read_well_in_a_generated_client():
+    doc = json.loads(COMMITTED.read_text())
+    found = {(m, p): op["operationId"] for p, ops in doc["paths"].items() for m, op in ops.items()}
+    assert found == OPERATIONS
+    schemas = set(doc["components"]["schemas"])
+    assert {
+        "MapCreate",
+        "MapInfo",
+        "TrajectoryCreate",
+        "TrajectoryInfo",
+        "ScanIn",
+        "ScanReply",
+        "ScanBatch",
+        "ScanBatchReply",
+        "MapPoses",
+        "Graph",
+        "GraphEdge",
+        "SlamConfig",
+    } <= schemas
+    assert not [s for s in schemas if "-" in s or "__" in s]  # no Foo-Input, no module paths
+    edge = doc["components"]["schemas"]["GraphEdge"]["properties"]
+    assert {"from", "to", "kind", "measurement", "covariance", "residual"} <= set(edge)
