@@ -24,11 +24,9 @@ from server.schemas import (
     ScanIn,
     ScanReply,
 )
-from slam.config import SlamConfig
 from slam.errors import ScanError
 from slam.geometry import Array
 from slam.io.tum import write_tum
-from slam.matching import MatchResult
 from slam.scan import LaserScan
 from slam.session import ScanUpdate, Session
 
@@ -82,11 +80,6 @@ def matrix(P: Array) -> list[list[float]] | None:
     return [[float(v) for v in row] for row in P] if np.all(np.isfinite(P)) else None
 
 
-def match_usable(result: MatchResult, config: SlamConfig) -> bool:
-    """Whether the session used the match rather than odometry (as slam.session does)."""
-    return result.converged and result.inliers >= config.matcher.min_inliers
-
-
 def scan_covariance(session: Session, update: ScanUpdate) -> Array | None:
     """Covariance (3, 3) of the scan's pose, GTSAM tangent order.
 
@@ -98,7 +91,7 @@ def scan_covariance(session: Session, update: ScanUpdate) -> Array | None:
     if update.is_keyframe:
         return P_kf
     m = update.match
-    if m is None or not match_usable(m, session.config):
+    if m is None or not update.match_used:
         return None
     D = gtsam.Pose2(*(float(v) for v in m.T_ref_new))
     Ad = np.asarray(D.inverse().AdjointMap(), dtype=np.float64)
@@ -113,7 +106,7 @@ def scan_reply(session: Session, seq: int, update: ScanUpdate) -> ScanReply:
         match = MatchSummary(
             method=m.method,
             converged=m.converged,
-            used=match_usable(m, session.config),
+            used=update.match_used,
             iterations=m.iterations,
             inliers=m.inliers,
             error_m=float(m.error) if np.isfinite(m.error) else -1.0,

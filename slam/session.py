@@ -48,6 +48,7 @@ class ScanUpdate:
     is_keyframe: bool
     pose: Array
     match: MatchResult | None
+    match_used: bool  # the pose follows the match (else odometry: the match failed)
     loop_closures: tuple[LoopClosure, ...]
     proposed_loops: int
     verified_loops: int
@@ -150,22 +151,22 @@ class Session:
 
         if not traj.keyframes:
             node = self._add_keyframe(traj, scan, T_bl, points, odom, None)
-            update = self._record(traj, scan, node, True, None, (), 0, 0)
-            return update
+            return self._record(traj, scan, node, True, None, False, (), 0, 0)
 
         # predicted pose of the scan relative to the current keyframe, from odometry
         assert traj.last_odom is not None and traj.kf_odom is not None
         T_kf_pred = compose(traj.T_kf_scan, between(traj.last_odom, odom))
         traj.last_odom = odom
         result = self._match_local(traj, points, T_kf_pred, between(traj.kf_odom, odom))
-        traj.T_kf_scan = result.T_ref_new if _usable(result, self.config) else T_kf_pred
-        if not _usable(result, self.config):
+        used = result.converged and result.inliers >= self.config.matcher.min_inliers
+        traj.T_kf_scan = result.T_ref_new if used else T_kf_pred
+        if not used:
             self.stats.matches_failed += 1
 
         if not self._is_keyframe(traj, scan.stamp):
-            return self._record(traj, scan, traj.keyframes[-1], False, result, (), 0, 0)
+            return self._record(traj, scan, traj.keyframes[-1], False, result, used, (), 0, 0)
 
-        node = self._add_keyframe(traj, scan, T_bl, points, odom, result)
+        node = self._add_keyframe(traj, scan, T_bl, points, odom, result if used else None)
         report = self.loop_closer.search(
             self.graph,
             node,
@@ -186,6 +187,7 @@ class Session:
             node,
             True,
             result,
+            used,
             tuple(report.accepted),
             report.proposed,
             report.verified,
@@ -229,7 +231,7 @@ class Session:
             self.graph.add_odometry(
                 prev, node, T_odom, odometry_covariance(T_odom, self.config.odometry)
             )
-            if result is not None and _usable(result, self.config):
+            if result is not None:
                 self.graph.add_scan_match(prev, node, result.T_ref_new, result.covariance)
         self.graph.update()
         self._keyframes[node] = _Keyframe(node, traj.trajectory_id, scan.stamp, scan, T_bl, points)
@@ -275,6 +277,7 @@ class Session:
         node: int,
         is_keyframe: bool,
         match: MatchResult | None,
+        match_used: bool,
         loops: tuple[LoopClosure, ...],
         proposed: int,
         verified: int,
@@ -291,6 +294,7 @@ class Session:
             is_keyframe,
             pose,
             match,
+            match_used,
             loops,
             proposed,
             verified,
@@ -330,7 +334,3 @@ class Session:
             log_odds_max=g.log_odds_max,
             max_range_m=g.max_range_m,
         )
-
-
-def _usable(result: MatchResult, config: SlamConfig) -> bool:
-    return result.converged and result.inliers >= config.matcher.min_inliers
