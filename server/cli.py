@@ -11,6 +11,7 @@ import logging
 import sys
 from pathlib import Path
 
+from server.replay import add_replay_command
 from slam.cli import add_commands, run_command
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -65,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     add_commands(sub)  # run, eval
     add_service_commands(sub)  # serve, openapi
-    # client commands (server.replay) are registered here, one line each
+    add_replay_command(sub)  # replay
     return parser
 
 

@@ -102,7 +102,8 @@ def canvas_stats(page) -> dict:
             const y = 0.299 * r + 0.587 * g + 0.114 * b;
             sum += y; sum2 += y * y;
             if (Math.abs(r - bg[0]) + Math.abs(g - bg[1]) + Math.abs(b - bg[2]) > 6) nonBg++;
-            if (Math.abs(r - tr) < 40 && Math.abs(g - tg) < 40 && Math.abs(b - tb) < 40) trajectory++;
+            const dr = Math.abs(r - tr), dg = Math.abs(g - tg), db = Math.abs(b - tb);
+            if (dr < 40 && dg < 40 && db < 40) trajectory++;
             if (r < 60 && g < 60 && b < 60) dark++;
             if (r > 245 && g > 245 && b > 245) light++;
           }

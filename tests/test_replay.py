@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import subprocess
+import time
 from pathlib import Path
 
 import httpx
@@ -68,7 +69,8 @@ def test_replay_command_options():
     parser = argparse.ArgumentParser(prog="slamd")
     add_replay_command(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["replay", "x.clf", "--map", "m", "--fast", "--batch", "10"])
-    assert (args.map_name, args.fast, args.batch, args.url) == ("m", True, 10, "http://127.0.0.1:8000")
+    assert (args.map_name, args.fast, args.batch) == ("m", True, 10)
+    assert args.url == "http://127.0.0.1:8000"
     args = parser.parse_args(["replay", "x.clf", "--map", "m"])
     assert (args.fast, args.rate) == (False, 1.0)
     with pytest.raises(SystemExit):
@@ -115,12 +117,25 @@ def test_batches_reuse_an_existing_map(service, records):
 
 def test_rate_keeps_the_log_timing(service, records):
     client, api = api_for(service)
-    rate = 20.0
+    rate = 5.0
+    chunk = records[:20]
+    done_at: list[float] = []
+    t0 = time.perf_counter()
     with client:
-        result = replay(records[:30], api, "slice-rate", "r1", rate=rate)
-    # 29 gaps of the log at 20x; the wall clock can only be later, never earlier
-    assert result.wall_s >= result.data_s / rate - 1e-3
-    assert result.real_time_factor == pytest.approx(rate, rel=0.25)
+        result = replay(
+            chunk,
+            api,
+            "slice-rate",
+            "r1",
+            rate=rate,
+            on_scans=lambda _n, _lat: done_at.append(time.perf_counter() - t0),
+        )
+    # scan k is never sent before (stamp_k - stamp_0) / rate: it can be late, not early
+    due = [(r.scan.stamp - chunk[0].scan.stamp) / rate for r in chunk]
+    assert all(done >= d for done, d in zip(done_at, due, strict=True))
+    assert result.wall_s >= result.data_s / rate
+    # and it does not dawdle: well above half speed even on a loaded machine
+    assert rate / 2 < result.real_time_factor <= rate
 
 
 class FlakyTransport(httpx.BaseTransport):
