@@ -54,37 +54,45 @@ def mark(ok: bool) -> str:
 
 
 def print_table(name: str, summary: dict, score: dict) -> None:
-    c = CARTOGRAPHER[name]
-    t = TARGETS[name]
-    rtf_c = c["data_s"] / c["wall_s"]
+    c, t = CARTOGRAPHER[name], TARGETS[name]
+    rtf, rtf_c = summary["real_time_factor"], c["data_s"] / c["wall_s"]
+
+    def pm(key: str, digits: int) -> str:
+        return f"{score[key + '_mean']:.{digits}f} ± {score[key + '_std']:.{digits}f}"
+
+    rows = [
+        (
+            "abs translational error [m]",
+            pm("abs_dt", 4),
+            f"{c['abs_dt_m']:.4f}",
+            f"<= {t['abs_dt_m']} ({mark(score['abs_dt_mean'] <= t['abs_dt_m'])})",
+        ),
+        ("sq. translational error [m²]", pm("sq_dt", 5), "-", ""),
+        (
+            "abs rotational error [deg]",
+            pm("abs_dyaw", 3),
+            f"{c['abs_dyaw_deg']:.3f}",
+            f"<= {t['abs_dyaw_deg']} ({mark(score['abs_dyaw_mean'] <= t['abs_dyaw_deg'])})",
+        ),
+        ("sq. rotational error [deg²]", pm("sq_dyaw", 3), "-", ""),
+        (
+            "real-time factor",
+            f"{rtf:.1f}x ({summary['data_duration_s']:.0f} s in {summary['wall_time_s']:.1f} s)",
+            f"{rtf_c:.1f}x ({c['data_s']} s in {c['wall_s']} s)",
+            f">= {t['rtf']}x ({mark(rtf >= t['rtf'])})",
+        ),
+        (
+            "nodes / loop closures accepted (proposed)",
+            f"{summary['nodes']} / {summary['loops_accepted']} ({summary['loops_proposed']})",
+            "",
+            "",
+        ),
+    ]
     print(f"\n## {name}  ({score['used']} relations used, {score['unmatched']} without a pose)")
     print("| figure | slamd | Cartographer | target |")
     print("|---|---|---|---|")
-    print(
-        f"| abs translational error [m] | {score['abs_dt_mean']:.4f} ± {score['abs_dt_std']:.4f}"
-        f" | {c['abs_dt_m']:.4f} | <= {t['abs_dt_m']} ({mark(score['abs_dt_mean'] <= t['abs_dt_m'])}) |"
-    )
-    print(
-        f"| sq. translational error [m²] | {score['sq_dt_mean']:.5f} ± {score['sq_dt_std']:.5f} | - | |"
-    )
-    print(
-        f"| abs rotational error [deg] | {score['abs_dyaw_mean']:.3f} ± {score['abs_dyaw_std']:.3f}"
-        f" | {c['abs_dyaw_deg']:.3f} | <= {t['abs_dyaw_deg']} "
-        f"({mark(score['abs_dyaw_mean'] <= t['abs_dyaw_deg'])}) |"
-    )
-    print(
-        f"| sq. rotational error [deg²] | {score['sq_dyaw_mean']:.3f} ± {score['sq_dyaw_std']:.3f} | - | |"
-    )
-    rtf = summary["real_time_factor"]
-    print(
-        f"| real-time factor | {rtf:.1f}x ({summary['data_duration_s']:.0f} s in "
-        f"{summary['wall_time_s']:.1f} s) | {rtf_c:.1f}x ({c['data_s']} s in {c['wall_s']} s) "
-        f"| >= {t['rtf']}x ({mark(rtf >= t['rtf'])}) |"
-    )
-    print(
-        f"| nodes / loop closures accepted (proposed) | {summary['nodes']} / "
-        f"{summary['loops_accepted']} ({summary['loops_proposed']}) | | |"
-    )
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
 
 
 def main() -> int:
