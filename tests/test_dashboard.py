@@ -177,11 +177,16 @@ def test_trajectory_lies_on_free_cells_of_the_grid(service, page):
 def test_follows_a_second_robot_live(service, page, records):
     assert page.text_content("#status") == "live"  # the event stream is open
     renders = int(page.evaluate("document.body.dataset.renders"))
+    events = int(page.evaluate("window.slamd.state.eventsSeen"))
     with httpx.Client(base_url=service, timeout=30.0) as client:
         chunk = records[FIRST_SCANS : FIRST_SCANS + LIVE_SCANS]
         replay(chunk, ServiceClient(client), MAP, "r2", rate=None)
     total = FIRST_SCANS + LIVE_SCANS
-    # well inside the page's 15 s safety poll: only the event stream can bring this
+    # the new scans' events reach the page on the stream, well inside its 15 s safety poll
+    page.wait_for_function(
+        "(before) => window.slamd.state.eventsSeen > before", arg=events, timeout=10_000
+    )
+    # ... and it redraws from them (slow on a loaded 2-core machine: no tight bound here)
     page.wait_for_function(
         """(total) => {
           const s = window.slamd.state;
@@ -190,7 +195,7 @@ def test_follows_a_second_robot_live(service, page, records):
                  s.drawn.poses === total;
         }""",
         arg=total,
-        timeout=10_000,
+        timeout=30_000,
     )
     assert int(page.evaluate("document.body.dataset.renders")) > renders
     assert page.locator("#trajectories li").count() == 2

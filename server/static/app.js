@@ -23,6 +23,7 @@
 
   const state = {
     map: null, // selected map name
+    eventsSeen: 0, // events of the selected map received on the stream
     info: null, // MapInfo
     trajectories: [], // TrajectoryInfo[]
     poses: null, // {trajectories: [{id, robot, stamps, poses}]}
@@ -348,6 +349,7 @@
       // keep-alive or non-JSON data: refetch anyway
     }
     if (data.map !== undefined && data.map !== state.map) return;
+    state.eventsSeen += 1;
     if (data.node_count !== undefined) setText("count-nodes", data.node_count);
     if (data.loop_closures !== undefined) setText("count-loops", data.loop_closures);
     refetch.info();
