@@ -11,8 +11,8 @@ from PIL import Image
 
 from slam.config import GridConfig
 from slam.errors import ConfigError, ParseError, ScanError, SlamError
+from slam.io.map_server import FREE_PIXEL, OCCUPIED_PIXEL, UNKNOWN_PIXEL
 from slam.maps import OccupancyGrid, read_map_yaml
-from slam.maps.occupancy import FREE_PIXEL, OCCUPIED_PIXEL, UNKNOWN_PIXEL
 from slam.scan import LaserScan
 
 RES = 0.1

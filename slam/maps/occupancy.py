@@ -28,9 +28,7 @@ from __future__ import annotations
 
 import io
 import logging
-import os
 from collections.abc import Iterable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
@@ -39,16 +37,20 @@ import yaml
 from numpy.typing import ArrayLike, NDArray
 
 from slam.config import GridConfig
-from slam.errors import ConfigError, MapError, ParseError, ScanError
+from slam.errors import ConfigError, MapError, ScanError
 from slam.geometry import Array
+from slam.io.map_server import (
+    FREE_PIXEL,
+    OCCUPIED_PIXEL,
+    UNKNOWN_PIXEL,
+    pgm_bytes,
+    relative_image_path,
+    write_pgm,
+)
+from slam.maps.raycast import RayCaster
 from slam.scan import LaserScan
 
 log = logging.getLogger(__name__)
-
-# map_server / map_saver trinary pixel values (negate 0)
-OCCUPIED_PIXEL = 0
-FREE_PIXEL = 254
-UNKNOWN_PIXEL = 205
 
 # cells kept free around the traversed box, so that rounding in the traversal can never
 # step outside the array
@@ -102,7 +104,7 @@ class OccupancyGrid:
         self._ix0 = 0
         self._L: NDArray[np.float32] = np.full((0, 0), np.nan, dtype=np.float32)
         self.scans_integrated = 0
-        self._caster = _RayCaster()
+        self._caster = RayCaster()
         self._values = np.empty(0, dtype=np.float32)
 
     # ---------------------------------------------------------------- construction
@@ -336,8 +338,8 @@ class OccupancyGrid:
                 free_thresh,
             )
         pgm_path, yaml_path = Path(pgm_path), Path(yaml_path)
-        _write_pgm(pgm_path, image)
-        image_name = _relative_image_path(pgm_path, yaml_path)
+        write_pgm(pgm_path, image)
+        image_name = relative_image_path(pgm_path, yaml_path)
         yaml_path.write_text(self.yaml_text(image_name, occupied_thresh, free_thresh))
 
     def yaml_text(
@@ -359,7 +361,7 @@ class OccupancyGrid:
 
     def pgm_bytes(self, occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> bytes:
         """The binary PGM of ``to_pgm_yaml``, in memory."""
-        return _pgm_bytes(self._exportable_image(occupied_thresh, free_thresh))
+        return pgm_bytes(self._exportable_image(occupied_thresh, free_thresh))
 
     def png_bytes(self, occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> bytes:
         """The PNG of ``to_png``, in memory."""
@@ -385,253 +387,6 @@ class OccupancyGrid:
         if self._L.size == 0:
             raise MapError("grid: nothing to export, no beam was integrated")
         return self.to_image(occupied_thresh, free_thresh)
-
-
-# -------------------------------------------------------------------- ray traversal
-
-# Samples per block of the traversal: a block's temporaries stay in the L2 cache, which
-# made the traversal ~3x faster than whole-scan arrays on the development machine.
-_BLOCK_SAMPLES = 32768
-_BLOCK_ROWS = 32
-
-
-class _RayCaster:
-    """Vectorised supercover traversal of one scan's rays, with reusable buffers.
-
-    A segment enters a new cell exactly where it crosses a grid line, so the cells it
-    passes through are its start cell and, for every crossing of a vertical line x = c
-    or a horizontal line y = c, the cell on the far side. Both families are generated
-    for all rays at once; no ordering is needed because the grid updates each cell once
-    per scan whatever the multiplicity. The last crossing enters the endpoint cell,
-    which the grid then overrides with its hit.
-
-    For the crossings of the lines major = c (major = x for vertical lines), in cell
-    units relative to the start cell (start s in [0, 1)^2, so floor(s_major) = 0), the
-    k-th crossing, k = 1..n with n = |floor(e_major)|, is at the line c_k = k if the ray
-    goes up, 1 - k if down. There the ray enters major cell sgn k, at the minor
-    coordinate s_minor + slope (c_k - s_major) = a + b k. Its flat offset is
-
-        P floor(a + b k) + q k,   P = minor stride, q = sgn * major stride.
-
-    Rays are sorted by n and evaluated in blocks of rows: k = 1..min(n) of a block as
-    one rank-2 product [b a] [k; 1], the ragged rest with k clamped to each ray's n
-    (the clamped padding repeats a ray's last cell, harmlessly).
-    """
-
-    def __init__(self) -> None:
-        self._k1 = np.ones((2, 0))  # rows k = 1, 2, ... and 1
-        self._out = np.empty(0, dtype=np.intp)
-        self._u = np.empty(_BLOCK_SAMPLES)
-        self._t = np.empty(_BLOCK_SAMPLES)
-
-    def cells(self, start: Array, end: Array, stride: int) -> NDArray[np.intp]:
-        """Flat offsets (row * stride + column) from the start cell of the cells entered
-        by each segment start -> end[i], with repeats; a view of an internal buffer.
-
-        start: (2,) in [0, 1)^2, end: (B, 2); cell units relative to the start cell.
-        """
-        n_xy = np.abs(np.floor(end))
-        n_max = int(n_xy.max(initial=0.0))
-        if self._k1.shape[1] < n_max:
-            m = max(n_max, 2 * self._k1.shape[1])
-            self._k1 = np.vstack((np.arange(1.0, m + 1.0), np.ones(m)))
-        if self._u.size < n_max:  # a block holds at least one whole ray
-            self._u, self._t = np.empty(n_max), np.empty(n_max)
-        # upper bound of the samples, padding included: each block pads to at most
-        # its longest ray
-        bound = int(n_xy.sum()) + 2 * _BLOCK_ROWS * n_max
-        if self._out.size < bound:
-            self._out = np.empty(max(bound, 2 * self._out.size), dtype=np.intp)
-        pos = self._crossings(start[0], start[1], end[:, 0], end[:, 1], float(stride), 1.0, 0)
-        pos = self._crossings(start[1], start[0], end[:, 1], end[:, 0], 1.0, float(stride), pos)
-        return self._out[:pos]
-
-    def _crossings(
-        self,
-        s_major: float,
-        s_minor: float,
-        e_major: Array,
-        e_minor: Array,
-        P: float,
-        Q: float,
-        pos: int,
-    ) -> int:
-        """Write the cells entered at the crossings of the lines major = const at pos."""
-        n = np.abs(np.floor(e_major))
-        order = np.argsort(n, kind="stable")
-        order = order[np.searchsorted(n[order], 0.5) :]  # rays with no crossing
-        if order.size == 0:
-            return pos
-        n, e_major, e_minor = n[order], e_major[order], e_minor[order]
-        d_major = e_major - s_major  # non-zero: every ray left crosses a line
-        sgn = np.where(d_major > 0, 1.0, -1.0)
-        slope = (e_minor - s_minor) / d_major
-        # c_k - s_major = sgn k + (0 if up else 1) - s_major
-        a = s_minor + slope * (np.where(sgn > 0, 0.0, 1.0) - s_major)
-        b = slope * sgn
-        q = sgn * Q
-        ba = np.column_stack((b, a))
-        k1 = self._k1
-        rows = min(_BLOCK_ROWS, max(1, _BLOCK_SAMPLES // int(n[-1])))
-        for i in range(0, n.size, rows):
-            j = min(i + rows, n.size)
-            g, lo, K = j - i, int(n[i]), int(n[j - 1])  # sorted: shortest, longest
-            # k = 1..lo, common to all rows of the block
-            out = self._out[pos : pos + g * lo].reshape(g, lo)
-            u = self._u[: g * lo].reshape(g, lo)
-            t = self._t[: g * lo].reshape(g, lo)
-            np.matmul(ba[i:j], k1[:, :lo], out=u)
-            np.floor(u, out=u)
-            if P != 1.0:
-                u *= P
-            np.multiply(q[i:j, None], k1[0:1, :lo], out=t)
-            u += t
-            np.copyto(out, u, casting="unsafe")
-            pos += g * lo
-            if K == lo:
-                continue
-            # k = lo+1..K, clamped to each row's n
-            w = K - lo
-            out = self._out[pos : pos + g * w].reshape(g, w)
-            u = self._u[: g * w].reshape(g, w)
-            kk = self._t[: g * w].reshape(g, w)
-            np.minimum(k1[0:1, lo:K], n[i:j, None], out=kk)
-            np.multiply(kk, b[i:j, None], out=u)
-            u += a[i:j, None]
-            np.floor(u, out=u)
-            if P != 1.0:
-                u *= P
-            kk *= q[i:j, None]
-            u += kk
-            np.copyto(out, u, casting="unsafe")
-            pos += g * w
-        return pos
-
-
-# -------------------------------------------------------------------- map files
-
-
-@dataclass(frozen=True, eq=False)
-class MapImage:
-    """A map_server image + YAML pair, as read back.
-
-    image: (H, W) uint8 pixels as stored, row 0 = TOP (max y).
-    resolution_m: cell side [m]. origin: (3,) world pose (x, y, yaw) [m, m, rad] of the
-    lower-left pixel. occupied_thresh, free_thresh, negate, mode: as in the YAML.
-    """
-
-    image: NDArray[np.uint8]
-    resolution_m: float
-    origin: Array
-    negate: int
-    occupied_thresh: float
-    free_thresh: float
-    mode: str
-    image_path: Path
-
-    def occupancy(self) -> NDArray[np.int8]:
-        """(H, W) map_server's reading, row 0 = top: 100 occupied, 0 free, -1 unknown.
-
-        As map_server does: p = (255 - pixel) / 255 (pixel / 255 with negate),
-        occupied if p > occupied_thresh, free if p < free_thresh.
-        """
-        pix = self.image.astype(np.float64)
-        p = pix / 255.0 if self.negate else (255.0 - pix) / 255.0
-        out = np.full(self.image.shape, -1, dtype=np.int8)
-        out[p > self.occupied_thresh] = 100
-        out[p < self.free_thresh] = 0
-        return out
-
-
-def read_map_yaml(yaml_path: str | Path) -> MapImage:
-    """Load a map_server YAML and the PGM/PNG image it names (relative to the YAML)."""
-    yaml_path = Path(yaml_path)
-    try:
-        meta = yaml.safe_load(yaml_path.read_text())
-    except yaml.YAMLError as exc:
-        raise ParseError(f"map YAML: {exc}", path=str(yaml_path)) from exc
-    if not isinstance(meta, dict):
-        raise ParseError("map YAML: expected a mapping", path=str(yaml_path))
-    missing = [k for k in ("image", "resolution", "origin") if k not in meta]
-    if missing:
-        raise ParseError(f"map YAML: missing keys {missing}", path=str(yaml_path))
-    image_path = Path(str(meta["image"]))
-    if not image_path.is_absolute():
-        image_path = yaml_path.parent / image_path
-    try:
-        origin = np.asarray(meta["origin"], dtype=np.float64).reshape(3)
-        resolution = float(meta["resolution"])
-        negate = int(meta.get("negate", 0))
-        occupied = float(meta.get("occupied_thresh", 0.65))
-        free = float(meta.get("free_thresh", 0.196))
-    except (TypeError, ValueError) as exc:
-        raise ParseError(f"map YAML: {exc}", path=str(yaml_path)) from exc
-    if image_path.suffix.lower() == ".pgm":
-        image = _read_pgm(image_path)
-    else:
-        from PIL import Image
-
-        with Image.open(image_path) as img:
-            image = np.asarray(img.convert("L"), dtype=np.uint8)
-    return MapImage(
-        image,
-        resolution,
-        origin,
-        negate,
-        occupied,
-        free,
-        str(meta.get("mode", "trinary")),
-        image_path,
-    )
-
-
-def _write_pgm(path: Path, image: NDArray[np.uint8]) -> None:
-    path.write_bytes(_pgm_bytes(image))
-
-
-def _pgm_bytes(image: NDArray[np.uint8]) -> bytes:
-    H, W = image.shape
-    header = f"P5\n# slamd occupancy grid\n{W} {H}\n255\n".encode("ascii")
-    return header + np.ascontiguousarray(image, dtype=np.uint8).tobytes()
-
-
-def _read_pgm(path: Path) -> NDArray[np.uint8]:
-    """An 8-bit binary (P5) PGM, comments allowed in the header."""
-    data = path.read_bytes()
-    fields: list[bytes] = []
-    pos = 0
-    while len(fields) < 4:
-        while pos < len(data) and data[pos : pos + 1].isspace():
-            pos += 1
-        if data[pos : pos + 1] == b"#":
-            pos = data.find(b"\n", pos)
-            if pos < 0:
-                break
-            continue
-        end = pos
-        while end < len(data) and not data[end : end + 1].isspace():
-            end += 1
-        if end == pos:
-            break
-        fields.append(data[pos:end])
-        pos = end
-    if len(fields) < 4 or fields[0] != b"P5":
-        raise ParseError("PGM: expected a binary (P5) header 'P5 W H maxval'", path=str(path))
-    try:
-        W, H, maxval = int(fields[1]), int(fields[2]), int(fields[3])
-    except ValueError as exc:
-        raise ParseError(f"PGM: bad header {fields}", path=str(path)) from exc
-    if maxval != 255:
-        raise ParseError(f"PGM: only 8-bit images (maxval 255), got {maxval}", path=str(path))
-    pos += 1  # the single whitespace after maxval
-    if H <= 0 or W <= 0 or len(data) - pos < H * W:
-        raise ParseError(f"PGM: expected {H} x {W} pixels after the header", path=str(path))
-    pixels = np.frombuffer(data, dtype=np.uint8, count=H * W, offset=pos)
-    return pixels.reshape(H, W).copy()
-
-
-def _relative_image_path(image_path: Path, yaml_path: Path) -> str:
-    return os.path.relpath(image_path.resolve(), yaml_path.resolve().parent)
 
 
 def _known(values: NDArray[np.float32]) -> NDArray[np.float32]:
