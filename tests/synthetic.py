@@ -15,7 +15,7 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from slam.geometry import between
+from slam.geometry import between, compose
 from slam.scan import LaserScan, Points2D, RangeBearingNoise
 
 FloatArray = NDArray[np.float64]
@@ -123,3 +123,25 @@ def corridor_world(length_m: float = 60.0, width_m: float = 3.0) -> FloatArray:
     """Two parallel walls along x, length_m long and width_m apart, centred on the origin."""
     h, w = length_m / 2.0, width_m / 2.0
     return np.array([[-h, -w, h, -w], [-h, w, h, w]], dtype=np.float64)
+
+
+def room_pose(rng: np.random.Generator) -> FloatArray:
+    """A random scanner pose inside room_world(), away from the walls."""
+    return np.array([rng.uniform(2.0, 5.0), rng.uniform(2.5, 5.0), rng.uniform(-np.pi, np.pi)])
+
+
+def scan_to_map_case(
+    rng: np.random.Generator,
+) -> tuple[Points2D, Points2D, FloatArray, FloatArray]:
+    """The pipeline's case in room_world(): a local map of 8 scans and a new scan taken
+    (0.15 m, -0.1 m, 4 deg) away, with an initial guess 6 cm / 2.5 deg off.
+
+    Returns (reference, new, T_ref_new truth, T_init).
+    """
+    world = room_world()
+    T_world_ref = room_pose(rng)
+    T_ref_new = np.array([0.15, -0.1, np.deg2rad(4.0)])
+    ref = local_map(world, T_world_ref, rng, scans=8)
+    new = simulate_scan(world, compose(T_world_ref, T_ref_new), rng).to_points()
+    T_init = T_ref_new + np.array([0.045, -0.04, np.deg2rad(2.5)])
+    return ref, new, T_ref_new, T_init

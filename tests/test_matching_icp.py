@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synthetic import corridor_world, local_map, room_world, simulate_scan, tangent_error
+from synthetic import (
+    corridor_world,
+    room_pose,
+    room_world,
+    scan_to_map_case,
+    simulate_scan,
+    tangent_error,
+)
 
 from slam.geometry import between, compose
 from slam.matching.icp import PointToLineICP, PointToPointICP
@@ -13,10 +20,6 @@ from slam.scan import Points2D
 WORLD = room_world()
 T_REF_NEW = np.array([0.3, -0.2, np.deg2rad(8.0)])
 P_INIT = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])  # not used by ICP
-
-
-def _reference_pose(rng: np.random.Generator) -> np.ndarray:
-    return np.array([rng.uniform(2.0, 5.0), rng.uniform(2.5, 5.0), rng.uniform(-np.pi, np.pi)])
 
 
 @pytest.mark.parametrize(
@@ -35,7 +38,7 @@ def test_recovers_known_transform_from_identity(
 ) -> None:
     """(0.3 m, -0.2 m, 8 deg) from identity with 10 % outliers (max_correspondence 1 m)."""
     rng = np.random.default_rng(seed)
-    T_world_ref = _reference_pose(rng)
+    T_world_ref = room_pose(rng)
     ref = simulate_scan(WORLD, T_world_ref, rng).to_points()
     new = simulate_scan(WORLD, compose(T_world_ref, T_REF_NEW), rng).to_points()
     r = matcher.match(ref, new, np.zeros(3), P_INIT)
@@ -49,11 +52,7 @@ def test_recovers_known_transform_from_identity(
 @pytest.mark.parametrize("seed", range(3))
 def test_point_to_line_against_a_local_map(seed: int) -> None:
     rng = np.random.default_rng(200 + seed)
-    T_world_ref = _reference_pose(rng)
-    T_ref_new = np.array([0.15, -0.1, np.deg2rad(4.0)])
-    ref = local_map(WORLD, T_world_ref, rng, scans=8)
-    new = simulate_scan(WORLD, compose(T_world_ref, T_ref_new), rng).to_points()
-    T_init = T_ref_new + np.array([0.045, -0.04, np.deg2rad(2.5)])
+    ref, new, T_ref_new, T_init = scan_to_map_case(rng)
     r = PointToLineICP().match(ref, new, T_init, P_INIT)
     e = between(T_ref_new, r.T_ref_new)
     assert r.converged

@@ -7,7 +7,9 @@ import pytest
 from synthetic import (
     corridor_world,
     local_map,
+    room_pose,
     room_world,
+    scan_to_map_case,
     simulate_scan,
     tangent_error,
 )
@@ -27,16 +29,11 @@ XY_TOL_M = 0.02
 THETA_TOL_RAD = np.deg2rad(0.3)
 
 
-def _reference_pose(rng: np.random.Generator) -> np.ndarray:
-    """A random scanner pose inside the room, away from the walls."""
-    return np.array([rng.uniform(2.0, 5.0), rng.uniform(2.5, 5.0), rng.uniform(-np.pi, np.pi)])
-
-
 @pytest.mark.parametrize("seed", range(6))
 def test_recovers_known_transform_from_identity(seed: int) -> None:
     """(0.3 m, -0.2 m, 8 deg) from identity, 10 % outliers: within 2 cm and 0.3 deg."""
     rng = np.random.default_rng(seed)
-    T_world_ref = _reference_pose(rng)
+    T_world_ref = room_pose(rng)
     ref = simulate_scan(WORLD, T_world_ref, rng).to_points()
     new = simulate_scan(WORLD, compose(T_world_ref, T_REF_NEW), rng).to_points()
     r = PICMatcher(max_correspondence_m=1.0).match(ref, new, np.zeros(3), P_WIDE)
@@ -52,11 +49,7 @@ def test_recovers_known_transform_from_identity(seed: int) -> None:
 def test_initial_error_inside_the_gate_against_a_local_map(seed: int) -> None:
     """Scan-to-map (the pipeline's case), start 6 cm / 2.5 deg off: within 1 cm, 0.2 deg."""
     rng = np.random.default_rng(100 + seed)
-    T_world_ref = _reference_pose(rng)
-    T_ref_new = np.array([0.15, -0.1, np.deg2rad(4.0)])
-    ref = local_map(WORLD, T_world_ref, rng, scans=8)
-    new = simulate_scan(WORLD, compose(T_world_ref, T_ref_new), rng).to_points()
-    T_init = T_ref_new + np.array([0.045, -0.04, np.deg2rad(2.5)])
+    ref, new, T_ref_new, T_init = scan_to_map_case(rng)
     r = PICMatcher().match(ref, new, T_init, P_ODOM)
     e = between(T_ref_new, r.T_ref_new)
     assert r.converged

@@ -23,6 +23,8 @@ iteration cycles (associate.Settling).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -74,9 +76,7 @@ class _ICPBase:
         self, reference: Points2D, c: FloatArray
     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """(i, j): new point i's nearest reference point j within max_correspondence_m."""
-        dist, idx = reference.tree.query(
-            c, k=1, distance_upper_bound=self.max_correspondence_m
-        )
+        dist, idx = reference.tree.query(c, k=1, distance_upper_bound=self.max_correspondence_m)
         i = np.flatnonzero(np.isfinite(dist))
         return i, idx[i]
 
@@ -105,25 +105,9 @@ class PointToPointICP(_ICPBase):
 
     name = "icp"
 
-    def __init__(
-        self,
-        *,
-        max_iterations: int = 40,
-        epsilon_xy_m: float = 1e-4,
-        epsilon_theta_rad: float = 1e-4,
-        max_correspondence_m: float = 0.5,
-        min_inliers: int = 30,
-        trim_factor: float = 3.0,
-        min_trim_m: float = 0.01,
-    ) -> None:
-        super().__init__(
-            max_iterations=max_iterations,
-            epsilon_xy_m=epsilon_xy_m,
-            epsilon_theta_rad=epsilon_theta_rad,
-            max_correspondence_m=max_correspondence_m,
-            min_inliers=min_inliers,
-            trim_factor=trim_factor,
-        )
+    def __init__(self, *, min_trim_m: float = 0.01, **params: Any) -> None:
+        """min_trim_m [m]: floor of the trimming distance; params: as _ICPBase."""
+        super().__init__(**params)
         self.min_trim_m = min_trim_m
 
     def match(
