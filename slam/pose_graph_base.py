@@ -281,6 +281,11 @@ class PoseGraphBase:
 
     # ---------------------------------------------------------------- solving
 
+    @property
+    def loops_pending(self) -> bool:
+        """A loop was added since the last ``update``."""
+        return self._loop_pending
+
     def update(self) -> None:
         """One iSAM2 update with only the factors and values added since the last one.
 

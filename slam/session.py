@@ -6,8 +6,9 @@ has moved far enough; every other scan is folded into its keyframe and keeps its
 relative to it, so each input scan has an output pose that follows the optimised graph.
 Several trajectories share one graph; loop closures are searched across all of them.
 A keyframe's loop search is spread over the scans that follow it (a few steps each), so
-no reply waits for a whole search; the steps are counted, not timed, so a replay of the
-same scans gives the same graph.
+no reply waits for a whole search; the loops it accepts join the next keyframe's iSAM2
+update. The steps are counted, not timed, so a replay of the same scans gives the same
+graph.
 """
 
 from __future__ import annotations
@@ -31,12 +32,13 @@ from slam.scan import LaserScan, Points2D, RangeBearingNoise
 log = logging.getLogger(__name__)
 
 DEFAULT_PRIOR_COVARIANCE = np.diag([1e-6, 1e-6, 1e-8])
-# a cached loop-closure submap is reused while every relative pose in it moved less than
-# this (m, m, rad): 1 mm, and 0.2 mrad (2 mm at 10 m), far below a match's precision
-LOOP_REFERENCE_TOLERANCE = np.array([1e-3, 1e-3, 2e-4])
+# a submap (the local map, a loop-closure reference) is kept while every relative pose in
+# it moved less than this (m, m, rad): 1 mm, and 0.2 mrad (2 mm at 10 m), far below a
+# match's precision
+SUBMAP_TOLERANCE = np.array([1e-3, 1e-3, 2e-4])
 LOOP_REFERENCE_CACHE = 128
-# a keyframe's loop search runs over the scans after it; when more searches than this are
-# pending (keyframes come faster than their searches' steps), the oldest run to their end
+# a keyframe's loop search runs over the scans after it; each search pending beyond this
+# many (keyframes come faster than their searches' steps) adds a step to every scan
 MAX_PENDING_SEARCHES = 2
 
 
@@ -52,7 +54,8 @@ class ScanUpdate:
     pose: T_world_base of this scan after this update (x, y, theta).
     loop_closures, proposed_loops, verified_loops: what the loop searches that finished
     during this call found; a keyframe's search runs over the scans after it, so they
-    may belong to an earlier keyframe (each LoopClosure names its nodes).
+    may belong to an earlier keyframe (each LoopClosure names its nodes). Its loops
+    move the graph at the next keyframe's update (or at finish_loop_searches).
     """
 
     trajectory_id: int
@@ -94,6 +97,19 @@ class _Keyframe:
     points: Points2D  # in the robot base frame of this keyframe
 
 
+@dataclass(frozen=True)
+class _Submap:
+    """Points of some keyframes placed at T_c_n, their poses in a common frame."""
+
+    nodes: list[int]
+    T_c_n: Array  # (len(nodes), 3)
+    points: Points2D
+
+    def fits(self, nodes: list[int], T_c_n: Array) -> bool:
+        """Still these nodes, each within SUBMAP_TOLERANCE of where it was placed."""
+        return self.nodes == nodes and bool(np.all(np.abs(self.T_c_n - T_c_n) <= SUBMAP_TOLERANCE))
+
+
 @dataclass
 class _Trajectory:
     """Per-trajectory state: where the robot is relative to its current keyframe."""
@@ -107,7 +123,7 @@ class _Trajectory:
     scan_stamps: list[float] = field(default_factory=list)
     scan_nodes: list[int] = field(default_factory=list)
     scan_offsets: list[Array] = field(default_factory=list)
-    local_map: Points2D | None = None
+    local_map: _Submap | None = None
     initial_pose: Array = field(default_factory=lambda: np.zeros(3))
     prior_covariance: Array = field(default_factory=lambda: DEFAULT_PRIOR_COVARIANCE)
 
@@ -142,8 +158,8 @@ class Session:
         self._trajectories: dict[int, _Trajectory] = {}
         self._keyframes: dict[int, _Keyframe] = {}
         self._next_node = 0
-        self._loop_searches: deque[tuple[_Trajectory, LoopSteps]] = deque()
-        self._loop_references: OrderedDict[int, tuple[list[int], Array, Points2D]] = OrderedDict()
+        self._loop_searches: deque[LoopSteps] = deque()
+        self._loop_references: OrderedDict[int, _Submap] = OrderedDict()
 
     # ----------------------------------------------------------------- trajectories
     def start_trajectory(
@@ -210,27 +226,24 @@ class Session:
             self.loop_matcher,
             lambda i: self._eligible_for_loop(node, i),
         )
-        self._loop_searches.append((traj, steps))
+        self._loop_searches.append(steps)
         return self._record(traj, scan, node, True, result, used, self._advance_loops())
 
     def _advance_loops(self, finish: bool = False) -> _LoopProgress:
-        """Run the pending loop searches, oldest first, for steps_per_scan steps (all
-        with 0 or ``finish``), and to their end those beyond the newest
-        MAX_PENDING_SEARCHES. A finished search's loops go into the graph at once.
+        """Run steps of the pending loop searches, oldest first: steps_per_scan of them,
+        one more for each search pending beyond MAX_PENDING_SEARCHES (so a backlog
+        drains a step at a time, never as one long call), all with 0 or ``finish``.
 
         Which steps run in which call depends only on the sequence of calls, never on
         time, so replaying the same scans reproduces the same graph.
         """
         per_scan = self.config.loop_closure.steps_per_scan
-        budget = per_scan
+        backlog = max(0, len(self._loop_searches) - MAX_PENDING_SEARCHES)
+        budget = per_scan * (1 + backlog)
         done = _LoopProgress()
-        while self._loop_searches:
-            behind = len(self._loop_searches) > MAX_PENDING_SEARCHES
-            if not (finish or per_scan == 0 or behind or budget > 0):
-                break
-            traj, steps = self._loop_searches[0]
+        while self._loop_searches and (finish or per_scan == 0 or budget > 0):
             try:
-                next(steps)
+                next(self._loop_searches[0])  # a costly step: a gate check, a match
                 budget -= 1
             except StopIteration as stop:
                 self._loop_searches.popleft()
@@ -239,22 +252,22 @@ class Session:
                 self.stats.loops_verified += report.verified
                 self.stats.loops_accepted += len(report.accepted)
                 done = done.plus(report)
-                if report.accepted:
-                    self.graph.update()
-                    budget -= 1
-                    self._rebuild_local_map(traj)
         return done
 
     def finish_loop_searches(self) -> tuple[LoopClosure, ...]:
-        """Run every pending loop search to its end; the loops they accepted."""
-        return self._advance_loops(finish=True).accepted
+        """Run every pending loop search to its end and put its loops into the graph;
+        the loops they accepted."""
+        accepted = self._advance_loops(finish=True).accepted
+        self.graph.update()
+        self._refresh_local_maps()
+        return accepted
 
     def _match_local(
         self, traj: _Trajectory, points: Points2D, T_kf_pred: Array, T_odom: Array
     ) -> MatchResult:
         assert traj.local_map is not None
         P_init = odometry_covariance(T_odom, self.config.odometry)
-        return self.matcher.match(traj.local_map, points, T_kf_pred, P_init)
+        return self.matcher.match(traj.local_map.points, points, T_kf_pred, P_init)
 
     def _is_keyframe(self, traj: _Trajectory, stamp: float) -> bool:
         k = self.config.keyframe
@@ -289,7 +302,10 @@ class Session:
             )
             if result is not None:
                 self.graph.add_scan_match(prev, node, result.T_ref_new, result.covariance)
+        loops = self.graph.loops_pending
         self.graph.update()
+        if loops:
+            self._refresh_local_maps()
         self._keyframes[node] = _Keyframe(node, traj.trajectory_id, scan.stamp, scan, T_bl, points)
         traj.keyframes.append(node)
         traj.kf_odom = odom
@@ -299,27 +315,37 @@ class Session:
         self._rebuild_local_map(traj)
         return node
 
+    def _refresh_local_maps(self) -> None:
+        """After loops moved the graph: each trajectory's local map at its new poses."""
+        for traj in self._trajectories.values():
+            if traj.keyframes:
+                self._rebuild_local_map(traj)
+
     def _rebuild_local_map(self, traj: _Trajectory) -> None:
+        """The last keyframes in the newest one's frame (kept if they did not move)."""
         window = traj.keyframes[-self.config.local_map.keyframes :]
-        traj.local_map = self._submap(window, self._relative_poses(window[-1], window))
+        T_c_n = self._relative_poses(window[-1], window)
+        if traj.local_map is None or not traj.local_map.fits(window, T_c_n):
+            traj.local_map = self._submap(window, T_c_n)
 
     def _relative_poses(self, center: int, nodes: list[int]) -> Array:
         """(len(nodes), 3): T_center_n of each node, from the current estimate."""
         T_w_c = self.graph.pose(center)
         return np.array([between(T_w_c, self.graph.pose(n)) for n in nodes]).reshape(-1, 3)
 
-    def _submap(self, nodes: list[int], T_c_n: Array) -> Points2D:
+    def _submap(self, nodes: list[int], T_c_n: Array) -> _Submap:
         """Points of ``nodes``, placed at T_c_n in a common frame, voxel-downsampled."""
         kfs = [self._keyframes[n] for n in nodes]
         parts = [kf.points.transformed(T) for kf, T in zip(kfs, T_c_n, strict=True)]
-        return Points2D.concatenate(parts).voxel_downsample(self.config.local_map.voxel_m)
+        points = Points2D.concatenate(parts).voxel_downsample(self.config.local_map.voxel_m)
+        return _Submap(nodes, T_c_n, points)
 
     def _loop_reference(self, node: int) -> Points2D:
         """A small submap around an earlier node: it and its neighbours on its trajectory.
 
         A revisit asks for the same old nodes many times in a row, so submaps are kept
         (with their k-d trees and surface models) while the window's relative poses stay
-        within LOOP_REFERENCE_TOLERANCE of those they were built with; the cache holds
+        within SUBMAP_TOLERANCE of those they were built with; the cache holds
         the LOOP_REFERENCE_CACHE most recently used (a deterministic rule, so a replay
         reproduces the same matches).
         """
@@ -330,19 +356,13 @@ class Session:
         window = ids[max(0, k - half) : k + half + 1]
         T_c_n = self._relative_poses(node, window)
         cached = self._loop_references.get(node)
-        if (
-            cached is not None
-            and cached[0] == window
-            and bool(np.all(np.abs(cached[1] - T_c_n) <= LOOP_REFERENCE_TOLERANCE))
-        ):
-            self._loop_references.move_to_end(node)
-            return cached[2]
-        submap = self._submap(window, T_c_n)
-        self._loop_references[node] = (window, T_c_n, submap)
+        if cached is None or not cached.fits(window, T_c_n):
+            cached = self._submap(window, T_c_n)
+            self._loop_references[node] = cached
         self._loop_references.move_to_end(node)
         if len(self._loop_references) > LOOP_REFERENCE_CACHE:
             self._loop_references.popitem(last=False)
-        return submap
+        return cached.points
 
     def _eligible_for_loop(self, node: int, candidate: int) -> bool:
         """Not one of the nodes the local map already ties the new node to."""

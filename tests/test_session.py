@@ -11,7 +11,7 @@ from slam.eval.relations import evaluate_relations
 from slam.geometry import between
 from slam.io import read_carmen, read_relations
 from slam.offline import run_records
-from slam.session import Session, UnknownTrajectoryError
+from slam.session import MAX_PENDING_SEARCHES, Session, UnknownTrajectoryError
 
 
 @pytest.fixture(scope="module")
@@ -66,3 +66,49 @@ def test_loop_closures_are_found_and_the_graph_is_consistent(slice_run):
 def test_unknown_trajectory_raises():
     with pytest.raises(UnknownTrajectoryError, match="trajectory 3"):
         Session().trajectory(3)
+
+
+def test_loop_searches_are_spread_one_step_per_scan_plus_the_backlog():
+    """With steps_per_scan 1, a call runs one costly loop step (a gate check, a match),
+    one more per search pending beyond MAX_PENDING_SEARCHES, and never a whole search
+    at once; the graph is updated once per keyframe, with the loops found since."""
+    records = read_carmen(Path(__file__).parent / "data" / "intel_slice.clf.bz2")
+    session = Session()
+    assert session.config.loop_closure.steps_per_scan == 1
+    tid = session.start_trajectory()
+    steps = updates = 0
+
+    def counting(inner):
+        nonlocal steps
+        while True:
+            try:
+                next(inner)
+            except StopIteration as stop:
+                return stop.value
+            steps += 1
+            yield
+
+    def counted_update():
+        nonlocal updates
+        updates += 1
+        graph_update()
+
+    search = session.loop_closer.steps
+    session.loop_closer.steps = lambda *a, **k: counting(search(*a, **k))
+    graph_update = session.graph.update
+    session.graph.update = counted_update
+    most = 0
+    for rec in records:
+        pending = len(session._loop_searches)
+        steps = updates = 0
+        result = session.add_scan(tid, rec.scan, rec.odom_pose, rec.T_base_laser)
+        # a keyframe queues its own search and updates the graph with its node and the
+        # loops found since the last keyframe; no other call touches the iSAM2
+        assert updates == int(result.is_keyframe)
+        backlog = max(0, pending + int(result.is_keyframe) - MAX_PENDING_SEARCHES)
+        assert steps <= 1 + backlog
+        most = max(most, steps)
+    assert session.stats.loops_accepted > 0
+    assert most <= 3  # the backlog stays short
+    session.finish_loop_searches()
+    assert not session._loop_searches

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
 from scipy.ndimage import distance_transform_edt, maximum_filter
 
@@ -147,15 +148,25 @@ class CorrelativeMatcher:
         for theta in thetas:
             p = xy @ rotation(float(theta)).T + T_center[:2] - field.origin
             c = np.clip(np.floor(p / res).astype(np.intp) + 2 * n, lo, hi)  # (N, 2)
-            ix = (c[:, 0, None] + offsets) * stride  # (N, M)
-            iy = c[:, 1, None] + offsets
-            # score[a, b] = mean_i L[x_i + a, y_i + b]
-            score = flat[ix[:, :, None] + iy[:, None, :]].mean(axis=0)
+            score = _scores(flat, stride, c[:, 0] - n, c[:, 1] - n, 2 * n + 1)
             a, b = np.unravel_index(int(np.argmax(score)), score.shape)
             T = np.array([T_center[0] + offsets[a] * res, T_center[1] + offsets[b] * res, theta])
             out.append((float(score[a, b]), T, _second_peak(score, a, b, far_cells)))
         out.sort(key=lambda h: -h[0])
         return out
+
+
+@numba.njit(cache=True)
+def _scores(flat: Array, stride: int, x0: Array, y0: Array, m: int) -> Array:
+    """score[a, b] = mean_i L[x0_i + a, y0_i + b] for a, b in [0, m), L = flat (row
+    length stride): each point's m x m window of the field, summed."""
+    score = np.zeros((m, m))
+    for i in range(x0.shape[0]):
+        for a in range(m):
+            row = (x0[i] + a) * stride + y0[i]
+            for b in range(m):
+                score[a, b] += flat[row + b]
+    return score / x0.shape[0]
 
 
 def _second_peak(score: Array, a: int, b: int, far_cells: float) -> float:
