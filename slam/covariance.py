@@ -30,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from slam.geometry import Array, rotation
@@ -62,6 +63,83 @@ def tangent_to_params(cov_tangent: ArrayLike, theta: float) -> Array:
     return 0.5 * (cov + cov.T)
 
 
+@njit(cache=True, error_model="numpy")
+def add_point_pair(
+    H: Array,
+    g: Array,
+    u: float,
+    v: float,
+    w_xx: float,
+    w_xy: float,
+    w_yy: float,
+    e_x: float,
+    e_y: float,
+) -> float:
+    """Add one pair's Jq^T W Jq to H (3, 3) and Jq^T W e to g (3,) in place (eq. 8).
+
+    u, v: the theta column of Jq [m]; w_*: the weight W = P_e^-1 [1/m^2]; e: the
+    residual a - q (+) n [m]. Returns the pair's e^T W e.
+    """
+    we_x = w_xx * e_x + w_xy * e_y  # W e
+    we_y = w_xy * e_x + w_yy * e_y
+    wu = w_xx * u + w_xy * v  # W (u, v)
+    wv = w_xy * u + w_yy * v
+    H[0, 0] += w_xx
+    H[0, 1] += w_xy
+    H[1, 1] += w_yy
+    H[0, 2] += wu
+    H[1, 2] += wv
+    H[2, 2] += u * wu + v * wv
+    g[0] += we_x
+    g[1] += we_y
+    g[2] += u * we_x + v * we_y
+    return e_x * we_x + e_y * we_y
+
+
+@njit(cache=True, error_model="numpy")
+def add_line_pair(
+    H: Array, g: Array, n_x: float, n_y: float, u: float, v: float, w: float, e: float
+) -> float:
+    """Add one scalar residual e = n^T (a - q (+) n_i) with weight w [1/m^2] to H and g.
+
+    Its Jacobian row is n^T Jq = (n_x, n_y, n_x u + n_y v). Returns w e^2.
+    """
+    j_t = n_x * u + n_y * v
+    H[0, 0] += w * n_x * n_x
+    H[0, 1] += w * n_x * n_y
+    H[1, 1] += w * n_y * n_y
+    H[0, 2] += w * n_x * j_t
+    H[1, 2] += w * n_y * j_t
+    H[2, 2] += w * j_t * j_t
+    g[0] += w * e * n_x
+    g[1] += w * e * n_y
+    g[2] += w * e * j_t
+    return w * e * e
+
+
+@njit(cache=True, error_model="numpy")
+def symmetrise_upper(H: Array) -> Array:
+    """Copy the upper triangle of the 3x3 H (what add_*_pair fill) into the lower."""
+    H[1, 0], H[2, 0], H[2, 1] = H[0, 1], H[0, 2], H[1, 2]
+    return H
+
+
+@njit(cache=True, error_model="numpy")
+def _normal_equations_point(
+    u: FloatArray,
+    v: FloatArray,
+    w_xx: FloatArray,
+    w_xy: FloatArray,
+    w_yy: FloatArray,
+    e_x: FloatArray,
+    e_y: FloatArray,
+) -> tuple[Array, Array, float]:
+    H, g, chi2 = np.zeros((3, 3)), np.zeros(3), 0.0
+    for i in range(e_x.shape[0]):
+        chi2 += add_point_pair(H, g, u[i], v[i], w_xx[i], w_xy[i], w_yy[i], e_x[i], e_y[i])
+    return symmetrise_upper(H), g, chi2
+
+
 def normal_equations_point(
     u: FloatArray,
     v: FloatArray,
@@ -77,18 +155,19 @@ def normal_equations_point(
     weight W_i = P_ei^-1 [1/m^2] (1, 0, 1 for the isotropic point-to-point ICP);
     e_x, e_y: (N,) residuals [m]. Returns H (3, 3), g (3,), chi2.
     """
-    we_x = w_xx * e_x + w_xy * e_y  # W e
-    we_y = w_xy * e_x + w_yy * e_y
-    wu = w_xx * u + w_xy * v  # W (u, v)
-    wv = w_xy * u + w_yy * v
-    n = e_x.shape[0]
-    s_xx = float(np.sum(w_xx)) if np.ndim(w_xx) else float(w_xx) * n
-    s_xy = float(np.sum(w_xy)) if np.ndim(w_xy) else float(w_xy) * n
-    s_yy = float(np.sum(w_yy)) if np.ndim(w_yy) else float(w_yy) * n
-    s_u, s_v = float(np.sum(wu)), float(np.sum(wv))
-    H = np.array([[s_xx, s_xy, s_u], [s_xy, s_yy, s_v], [s_u, s_v, float(u @ wu + v @ wv)]])
-    g = np.array([float(np.sum(we_x)), float(np.sum(we_y)), float(u @ we_x + v @ we_y)])
-    return H, g, float(e_x @ we_x + e_y @ we_y)
+    shape = np.shape(e_x)
+    w = [np.broadcast_to(np.asarray(x, dtype=np.float64), shape) for x in (w_xx, w_xy, w_yy)]
+    return _normal_equations_point(u, v, *w, e_x, e_y)
+
+
+@njit(cache=True, error_model="numpy")
+def _normal_equations_line(
+    n_x: FloatArray, n_y: FloatArray, u: FloatArray, v: FloatArray, w: FloatArray, e: FloatArray
+) -> tuple[Array, Array, float]:
+    H, g, chi2 = np.zeros((3, 3)), np.zeros(3), 0.0
+    for i in range(e.shape[0]):
+        chi2 += add_line_pair(H, g, n_x[i], n_y[i], u[i], v[i], w[i], e[i])
+    return symmetrise_upper(H), g, chi2
 
 
 def normal_equations_line(
@@ -96,21 +175,16 @@ def normal_equations_line(
     n_y: FloatArray,
     u: FloatArray,
     v: FloatArray,
-    w: FloatArray,
+    w: FloatArray | float,
     e: FloatArray,
 ) -> tuple[Array, Array, float]:
     """H, g and chi2 for scalar residuals e_i = n_j^T (a_j - q (+) n_i) along normals.
 
-    n_x, n_y: (N,) unit normals; u, v: (N,) theta column of Jq_i [m]; w: (N,) weights
-    1/sigma_i^2 [1/m^2]; e: (N,) signed residuals [m]. The scalar Jacobian row is
-    n^T Jq_i = (n_x, n_y, n_x u + n_y v).
+    n_x, n_y: (N,) unit normals; u, v: (N,) theta column of Jq_i [m]; w: (N,) or scalar
+    weights 1/sigma_i^2 [1/m^2]; e: (N,) signed residuals [m] (add_line_pair).
     """
-    j_t = n_x * u + n_y * v
-    rows = np.stack((n_x, n_y, j_t))  # (3, N)
-    H = (rows * w) @ rows.T
-    we = w * e
-    g = rows @ we
-    return H, g, float(e @ we)
+    w = np.broadcast_to(np.asarray(w, dtype=np.float64), np.shape(e))
+    return _normal_equations_line(n_x, n_y, u, v, w, e)
 
 
 def solve_step(H: Array, g: Array) -> Array:

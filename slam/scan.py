@@ -11,11 +11,12 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from slam.errors import ScanError
-from slam.geometry import Array, rotation, transform_points
+from slam.geometry import Array
 
 FloatArray = NDArray[np.float64]
 
@@ -155,8 +156,8 @@ class Points2D:
         """T (+) points; covariances rotated by R(theta)."""
         if not np.any(T):
             return self
-        R = rotation(float(T[2]))
-        return Points2D(transform_points(T, self.xy), R @ self.cov @ R.T, self.normal_radius_m)
+        xy, cov = _transformed(np.asarray(T, dtype=np.float64), self.xy, self.cov)
+        return Points2D(xy, cov, self.normal_radius_m)
 
     def subset(self, index: NDArray[np.int64] | NDArray[np.bool_]) -> Points2D:
         return Points2D(self.xy[index], self.cov[index], self.normal_radius_m)
@@ -201,6 +202,31 @@ class Points2D:
         angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy) + 0.5 * np.pi
         normals[ok] = np.column_stack((np.cos(angle), np.sin(angle)))[ok]
         return normals
+
+
+@njit(cache=True, error_model="numpy")
+def rotate_cov_point(
+    c: float, s: float, p_xx: float, p_xy: float, p_yy: float
+) -> tuple[float, float, float]:
+    """R P R^T for R = R(theta), c = cos theta, s = sin theta; P as (xx, xy, yy)."""
+    cc, ss, cs = c * c, s * s, c * s
+    r_xx = cc * p_xx - 2.0 * cs * p_xy + ss * p_yy
+    r_xy = cs * (p_xx - p_yy) + (cc - ss) * p_xy
+    r_yy = ss * p_xx + 2.0 * cs * p_xy + cc * p_yy
+    return r_xx, r_xy, r_yy
+
+
+@njit(cache=True, error_model="numpy")
+def _transformed(T: Array, xy: FloatArray, cov: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """T (+) xy (N, 2) and R(theta) cov R(theta)^T (N, 2, 2)."""
+    c, s = np.cos(T[2]), np.sin(T[2])
+    xy_T, cov_T = np.empty_like(xy), np.empty_like(cov)
+    for i in range(xy.shape[0]):
+        xy_T[i, 0] = c * xy[i, 0] - s * xy[i, 1] + T[0]
+        xy_T[i, 1] = s * xy[i, 0] + c * xy[i, 1] + T[1]
+        r_xx, r_xy, r_yy = rotate_cov_point(c, s, cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 1])
+        cov_T[i, 0, 0], cov_T[i, 0, 1], cov_T[i, 1, 0], cov_T[i, 1, 1] = r_xx, r_xy, r_xy, r_yy
+    return xy_T, cov_T
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,10 +1,10 @@
 """Shared pieces of the matchers: the cached reference model, Jq, convergence, inputs.
 
 The reference of a scan-to-map match is reused for many new scans, so what depends only
-on it (the k-d tree, pIC's Surface) is computed once per Points2D object and kept while
+on it (the neighbour grid, pIC's Surface) is computed once per Points2D object and kept while
 that object lives (a weak-keyed cache: nothing here keeps a reference alive).
 
-Padding: cKDTree.query marks a missing neighbour (none within distance_upper_bound) with
+Padding: a neighbour query marks a missing neighbour (none within the radius) with
 index len(reference). Every per-reference array here has one extra row at that index,
 so gathered arrays keep their shape; the miss is masked by its infinite distance.
 """
@@ -16,12 +16,13 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from slam.errors import MatchError
 from slam.geometry import Array, wrap_angle
-from slam.scan import Points2D
+from slam.matching.kernels import Grid
+from slam.scan import Points2D, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
 
@@ -41,10 +42,19 @@ class ReferenceModel:
 
     def __init__(self, reference: Points2D) -> None:
         self.size = len(reference)
-        self.tree: cKDTree = reference.tree
+        self.grid = Grid.build(reference.xy) if self.size else None
         self.xy_pad: FloatArray = np.vstack((reference.xy, np.zeros((1, 2))))
         self._cov = reference.cov
         self._normal_radius_m = reference.normal_radius_m
+
+    def neighbours(
+        self, points: FloatArray, k: int, radius_m: float
+    ) -> tuple[FloatArray, NDArray[np.intp]]:
+        """(d, idx), each (N, k): the k nearest reference points of each of points (N, 2)
+        closer than radius_m [m], nearest first; a miss is (inf, size) (Grid.query)."""
+        if self.grid is None:
+            return np.full((len(points), k), np.inf), np.full((len(points), k), self.size)
+        return self.grid.query(points, k, radius_m)
 
     @cached_property
     def cov_pad(self) -> FloatArray:
@@ -58,50 +68,69 @@ class ReferenceModel:
     @cached_property
     def surface(self) -> Surface:
         """The reference as samples of its local lines, for pIC (see Surface)."""
-        xy = self.xy_pad.copy()
-        cov = self.cov_pad.copy()
-        tangent = np.zeros((self.size + 1, 2))
         if self.size < 3:
-            return Surface(np.hstack((xy, cov, tangent)))
+            return Surface(np.hstack((self.xy_pad, self.cov_pad, np.zeros((self.size + 1, 2)))))
         pts = self.xy_pad[:-1]
-        d, idx = self.tree.query(
-            pts, k=min(8, self.size), distance_upper_bound=self._normal_radius_m
-        )
-        w = d <= self._normal_radius_m
-        m = w.sum(axis=1)
-        nb = self.xy_pad[idx]  # a miss gathers the padding row, masked by w
-        mean = (nb * w[..., None]).sum(axis=1) / np.maximum(m, 1)[:, None]
-        dev = (nb - mean[:, None, :]) * w[..., None]
-        s_xx = (dev[..., 0] ** 2).sum(axis=1)
-        s_yy = (dev[..., 1] ** 2).sum(axis=1)
-        s_xy = (dev[..., 0] * dev[..., 1]).sum(axis=1)
+        d, idx = self.neighbours(pts, min(8, self.size), self._normal_radius_m)
+        return Surface(_surface_rows(pts, self._cov, d, idx, self._normal_radius_m))
+
+
+@njit(cache=True, error_model="numpy")
+def _surface_rows(
+    pts: FloatArray, cov: FloatArray, d: FloatArray, idx: NDArray[np.intp], radius_m: float
+) -> FloatArray:
+    """Surface.rows of the points pts (M, 2) with covariances cov (M, 2, 2) [m^2].
+
+    d, idx: (M, k) the k nearest neighbours of each point within radius_m
+    [m] (the point itself first); see Surface for the model.
+    """
+    M = pts.shape[0]
+    rows = np.zeros((M + 1, 7))
+    for i in range(M):
+        rows[i, 0], rows[i, 1] = pts[i, 0], pts[i, 1]
+        rows[i, 2], rows[i, 3], rows[i, 4] = cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 1]
+        m, mean_x, mean_y = 0, 0.0, 0.0
+        for k in range(d.shape[1]):
+            if d[i, k] <= radius_m:
+                m += 1
+                mean_x += pts[idx[i, k], 0]
+                mean_y += pts[idx[i, k], 1]
+        if m < 2:
+            # no neighbour within radius_m (clutter; grazing or distant walls sampled
+            # metres apart): nothing says where its surface lies; moved out of every gate
+            rows[i, 0] = rows[i, 1] = _OUT_OF_REACH_M
+            continue
+        mean_x, mean_y = mean_x / m, mean_y / m
+        s_xx = s_xy = s_yy = 0.0
+        for k in range(d.shape[1]):
+            if d[i, k] <= radius_m:
+                dev_x, dev_y = pts[idx[i, k], 0] - mean_x, pts[idx[i, k], 1] - mean_y
+                s_xx += dev_x * dev_x
+                s_xy += dev_x * dev_y
+                s_yy += dev_y * dev_y
         phi = 0.5 * np.arctan2(2.0 * s_xy, s_xx - s_yy)  # direction of the line
         t_x, t_y = np.cos(phi), np.sin(phi)
         n_x, n_y = -t_y, t_x
         half_sum, half_diff = 0.5 * (s_xx + s_yy), np.hypot(0.5 * (s_xx - s_yy), s_xy)
         S_tt, S_nn = half_sum + half_diff, half_sum - half_diff  # scatter along / across
-        c = self._cov
-        var_n = n_x * n_x * c[:, 0, 0] + 2.0 * n_x * n_y * c[:, 0, 1] + n_y * n_y * c[:, 1, 1]
-        line = (m >= 3) & (S_tt > 0.0) & (S_nn <= 9.0 * var_n * np.maximum(m - 2, 1))
-        i = np.flatnonzero(line)
-        off = (pts[i, 0] - mean[i, 0]) * n_x[i] + (pts[i, 1] - mean[i, 1]) * n_y[i]
-        xy[i, 0] -= off * n_x[i]
-        xy[i, 1] -= off * n_y[i]
-        cov[i, 0] += _ALONG_LINE_VAR_M2 * t_x[i] * t_x[i]
-        cov[i, 1] += _ALONG_LINE_VAR_M2 * t_x[i] * t_y[i]
-        cov[i, 2] += _ALONG_LINE_VAR_M2 * t_y[i] * t_y[i]
-        tangent[i, 0], tangent[i, 1] = t_x[i], t_y[i]
-        # not a line but with neighbours (corners, curves): the partner lies within about
-        # half the spacing d_1 to the nearest neighbour, in an unknown direction
-        i = np.flatnonzero(~line & (m >= 2))
-        v = d[i, 1] ** 2 / 12.0
-        cov[i, 0] += v
-        cov[i, 2] += v
-        # no neighbour within normal_radius_m (clutter; grazing or distant walls sampled
-        # metres apart): nothing says where its surface lies; moved out of every gate
-        xy[np.flatnonzero(m < 2)] = _OUT_OF_REACH_M
-        xy[-1] = _OUT_OF_REACH_M  # the padding row of a k-d tree miss, likewise
-        return Surface(np.hstack((xy, cov, tangent)))
+        var_n = n_x * n_x * rows[i, 2] + 2.0 * n_x * n_y * rows[i, 3] + n_y * n_y * rows[i, 4]
+        if m >= 3 and S_tt > 0.0 and S_nn <= 9.0 * var_n * max(m - 2, 1):
+            off = (pts[i, 0] - mean_x) * n_x + (pts[i, 1] - mean_y) * n_y
+            rows[i, 0] -= off * n_x
+            rows[i, 1] -= off * n_y
+            rows[i, 2] += _ALONG_LINE_VAR_M2 * t_x * t_x
+            rows[i, 3] += _ALONG_LINE_VAR_M2 * t_x * t_y
+            rows[i, 4] += _ALONG_LINE_VAR_M2 * t_y * t_y
+            rows[i, 5], rows[i, 6] = t_x, t_y
+        else:
+            # not a line but with neighbours (corners, curves): the partner lies within
+            # about half the spacing d_1 to the nearest neighbour, in an unknown direction
+            v = d[i, 1] ** 2 / 12.0
+            rows[i, 2] += v
+            rows[i, 4] += v
+    # the padding row of a neighbour miss: out of reach, identity covariance
+    rows[M, 0], rows[M, 1], rows[M, 2], rows[M, 4] = _OUT_OF_REACH_M, _OUT_OF_REACH_M, 1.0, 1.0
+    return rows
 
 
 @dataclass(frozen=True)
@@ -135,7 +164,7 @@ class Surface:
     of reach: no gate accepts them.
 
     rows: (N + 1, 7) = (x, y, P_xx, P_xy, P_yy, t_x, t_y) [m, m^2, -], packed so that
-    one gather serves a whole k-d tree answer; t is the unit direction of the line (0
+    one gather serves a whole neighbour query; t is the unit direction of the line (0
     for points that are not on one). The last row is the padding row of a miss (also
     out of reach).
     """
@@ -164,33 +193,54 @@ def reference_model(reference: Points2D) -> ReferenceModel:
     return model
 
 
+def nearest(
+    reference: Points2D, c: FloatArray, max_correspondence_m: float
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """(i, j): each c_i (N, 2) that has one, its nearest reference point r_j closer than
+    max_correspondence_m [m]."""
+    dist, idx = reference_model(reference).neighbours(c, 1, max_correspondence_m)
+    i = np.flatnonzero(np.isfinite(dist[:, 0]))
+    return i, idx[i, 0]
+
+
 def new_cov_components(new: Points2D) -> tuple[FloatArray, FloatArray, FloatArray]:
     """P_ni as (xx, xy, yy), each (N,) [m^2]."""
     return new.cov[:, 0, 0], new.cov[:, 0, 1], new.cov[:, 1, 1]
 
 
+@njit(cache=True, error_model="numpy")
 def rotate_cov(
     theta: float, p_xx: FloatArray, p_xy: FloatArray, p_yy: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Jn P_n Jn^T with Jn = R(theta) (seed 003 eq. 3), as (xx, xy, yy) components."""
     c, s = np.cos(theta), np.sin(theta)
-    cc, ss, cs = c * c, s * s, c * s
-    r_xx = cc * p_xx - 2.0 * cs * p_xy + ss * p_yy
-    r_xy = cs * (p_xx - p_yy) + (cc - ss) * p_xy
-    r_yy = ss * p_xx + 2.0 * cs * p_xy + cc * p_yy
+    r_xx, r_xy, r_yy = np.empty_like(p_xx), np.empty_like(p_xx), np.empty_like(p_xx)
+    for i in range(p_xx.shape[0]):
+        r_xx[i], r_xy[i], r_yy[i] = rotate_cov_point(c, s, p_xx[i], p_xy[i], p_yy[i])
     return r_xx, r_xy, r_yy
 
 
+@njit(cache=True, error_model="numpy")
+def compound_point(
+    q: Array, c: float, s: float, n_x: float, n_y: float
+) -> tuple[float, float, float, float]:
+    """q (+) n and the theta column (u, v) of Jq for one point; c, s = cos, sin q_theta."""
+    rx = c * n_x - s * n_y
+    ry = s * n_x + c * n_y
+    return rx + q[0], ry + q[1], -ry, rx
+
+
+@njit(cache=True, error_model="numpy")
 def compound(q: Array, n: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """c_i = q (+) n_i and the theta column (u_i, v_i) of Jq = d(q (+) n_i)/dq.
 
     n: (N, 2) [m]. Returns c (N, 2), u (N,), v (N,) with (u, v) = (-(R n)_y, (R n)_x).
     """
     c, s = np.cos(q[2]), np.sin(q[2])
-    rx = c * n[:, 0] - s * n[:, 1]
-    ry = s * n[:, 0] + c * n[:, 1]
-    ci = np.column_stack((rx + q[0], ry + q[1]))
-    return ci, -ry, rx
+    ci, u, v = np.empty((n.shape[0], 2)), np.empty(n.shape[0]), np.empty(n.shape[0])
+    for i in range(n.shape[0]):
+        ci[i, 0], ci[i, 1], u[i], v[i] = compound_point(q, c, s, n[i, 0], n[i, 1])
+    return ci, u, v
 
 
 def step_converged(dq: Array, epsilon_xy_m: float, epsilon_theta_rad: float) -> bool:

@@ -54,12 +54,19 @@ import weakref
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from slam.covariance import hessian_covariance, normal_equations_point, solve_step
+from slam.covariance import add_point_pair, hessian_covariance, solve_step, symmetrise_upper
 from slam.errors import MatchError
 from slam.geometry import Array, wrap_angle
-from slam.matching.associate import Settling, compound, rotate_cov, validate_pose_inputs
+from slam.matching.associate import (
+    Settling,
+    compound,
+    compound_point,
+    reference_model,
+    validate_pose_inputs,
+)
 from slam.matching.base import MatchResult, failed_result
 from slam.matching.icp import closed_form
 from slam.matching.trimmed import (
@@ -73,7 +80,7 @@ from slam.matching.trimmed import (
     trim,
     trimmed_fit,
 )
-from slam.scan import Points2D
+from slam.scan import Points2D, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
 
@@ -92,7 +99,8 @@ def neighbourhood_covariances(
 
     beam_order: the M neighbours are the adjacent points in array order (M // 2 before,
     the rest after; shifted inwards at the ends), as in a scan; else its M nearest
-    points (k-d tree), as in a local map. Returns (N, 3) [m^2] as (xx, xy, yy).
+    points (associate.ReferenceModel.neighbours), as in a local map. Returns (N, 3)
+    [m^2] as (xx, xy, yy).
     """
     xy = points.xy
     n = xy.shape[0]
@@ -103,7 +111,7 @@ def neighbourhood_covariances(
         start = np.clip(np.arange(n) - m // 2, 0, n - m - 1)
         idx = start[:, None] + np.arange(m + 1)
     else:
-        _, idx = points.tree.query(xy, k=m + 1)
+        _, idx = reference_model(points).neighbours(xy, m + 1, np.inf)
     d = xy[idx]  # (N, M + 1, 2): p_k
     d = d - d.mean(axis=1, keepdims=True)  # p_k - p_bar
     dx, dy = d[..., 0], d[..., 1]
@@ -146,28 +154,51 @@ def gtls_fit(
     H, chi2 = np.zeros((3, 3)), 0.0
     i = j = np.empty(0, dtype=np.intp)
     for k in range(1, max_iterations + 1):
-        c, u, v = compound(q, x)  # q_i = R x_i + t
+        c, _, _ = compound(q, x)  # q_i = R x_i + t
         i, j = associate(c)
         e = y[j] - c[i]  # y_i - q_i
         keep = trim(np.sum(e * e, axis=1), trim_fraction)  # III-E: spatial distance
-        i, j, e = i[keep], j[keep], e[keep]
+        i, j = i[keep], j[keep]
         if i.size < min_pairs:
             return TrimmedFit(q0, i, j, k, False, False), H, chi2
-        # eq. (2): weight (C_yi + R C_xi R^T)^-1, inverted in closed form
-        p_xx, p_xy, p_yy = rotate_cov(float(q[2]), C_x[i, 0], C_x[i, 1], C_x[i, 2])
-        p_xx = p_xx + C_y[j, 0] + min_variance_m2
-        p_xy = p_xy + C_y[j, 1]
-        p_yy = p_yy + C_y[j, 2] + min_variance_m2
-        det = p_xx * p_yy - p_xy * p_xy
-        H, g, chi2 = normal_equations_point(
-            u[i], v[i], p_yy / det, -p_xy / det, p_xx / det, e[:, 0], e[:, 1]
-        )
+        H, g, chi2 = _normal_equations(x, y, C_x, C_y, q, i, j, min_variance_m2)
         q_prev, q = q, q + solve_step(H, g)
         q[2] = wrap_angle(q[2])
         final = settle(q_prev, q)
         if final is not None:
             return TrimmedFit(final, i, j, k, True, True), H, chi2
     return TrimmedFit(q, i, j, max_iterations, False, True), H, chi2
+
+
+@njit(cache=True, error_model="numpy")
+def _normal_equations(
+    x: FloatArray,
+    y: FloatArray,
+    C_x: FloatArray,
+    C_y: FloatArray,
+    q: Array,
+    i: IntArray,
+    j: IntArray,
+    min_variance_m2: float,
+) -> tuple[Array, Array, float]:
+    """H, g, chi2 of eq. (2) at q for the pairs (x_i, y_j), seed 003 eq. (8).
+
+    x (N, 2), y (K, 2) [m]; C_x (N, 3), C_y (K, 3) [m^2] as (xx, xy, yy). The weight
+    (C_yj + R C_xi R^T + min_variance_m2 I)^-1 is inverted in closed form.
+    """
+    H, g, chi2 = np.zeros((3, 3)), np.zeros(3), 0.0
+    cos_q, sin_q = np.cos(q[2]), np.sin(q[2])
+    for k in range(i.shape[0]):
+        a, b = i[k], j[k]
+        c_x, c_y, u, v = compound_point(q, cos_q, sin_q, x[a, 0], x[a, 1])  # q_i
+        p_xx, p_xy, p_yy = rotate_cov_point(cos_q, sin_q, C_x[a, 0], C_x[a, 1], C_x[a, 2])
+        p_xx = p_xx + C_y[b, 0] + min_variance_m2
+        p_xy = p_xy + C_y[b, 1]
+        p_yy = p_yy + C_y[b, 2] + min_variance_m2
+        det = p_xx * p_yy - p_xy * p_xy
+        e_x, e_y = y[b, 0] - c_x, y[b, 1] - c_y  # y_i - q_i
+        chi2 += add_point_pair(H, g, u, v, p_yy / det, -p_xy / det, p_xx / det, e_x, e_y)
+    return symmetrise_upper(H), g, chi2
 
 
 class GTLSICP(TrimmedICP):

@@ -1,7 +1,7 @@
 """ICP baselines: point-to-point (closed form) and point-to-line (Gauss-Newton).
 
 Both associate each c_i = q (+) n_i with its Euclidean nearest reference point within
-max_correspondence_m (one k-d tree query per iteration), then reject the worst pairs:
+max_correspondence_m (one neighbour query per iteration), then reject the worst pairs:
 
 * point-to-point keeps pairs with |e_i| <= trim_factor * median |e_i|. For isotropic
   Gaussian residuals |e| is Rayleigh distributed, median = 1.18 sigma, so the default
@@ -26,32 +26,35 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from slam.covariance import (
+    add_line_pair,
     hessian_covariance,
-    normal_equations_line,
     normal_equations_point,
     solve_step,
+    symmetrise_upper,
 )
 from slam.geometry import Array, wrap_angle
 from slam.matching.associate import (
     Settling,
     compound,
-    new_cov_components,
-    rotate_cov,
+    compound_point,
+    nearest,
     validate_pose_inputs,
 )
 from slam.matching.base import MatchResult
-from slam.scan import Points2D
+from slam.scan import Points2D, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
 
 _MAD_TO_SIGMA = 1.4826
 
 
 class _ICPBase:
-    """Shared settings and the nearest-neighbour search of the ICP variants."""
+    """Shared settings of the ICP variants."""
 
     name = "icp"
 
@@ -71,14 +74,6 @@ class _ICPBase:
         self.max_correspondence_m = max_correspondence_m
         self.min_inliers = max(min_inliers, 3)
         self.trim_factor = trim_factor
-
-    def _nearest(
-        self, reference: Points2D, c: FloatArray
-    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """(i, j): new point i's nearest reference point j within max_correspondence_m."""
-        dist, idx = reference.tree.query(c, k=1, distance_upper_bound=self.max_correspondence_m)
-        i = np.flatnonzero(np.isfinite(dist))
-        return i, idx[i]
 
     def _result(
         self,
@@ -126,12 +121,13 @@ class PointToPointICP(_ICPBase):
         settle = Settling(self.epsilon_xy_m, self.epsilon_theta_rad)
         for k in range(1, self.max_iterations + 1):
             c, _, _ = compound(q, n)
-            i, j = self._nearest(reference, c)
-            d2 = np.sum((r[j] - c[i]) ** 2, axis=1)
-            if i.size:
-                trim = max(self.trim_factor * float(np.sqrt(np.median(d2))), self.min_trim_m)
-                keep = d2 <= trim * trim
-                i, j = i[keep], j[keep]
+            i, j = _trim_point_pairs(
+                r,
+                c,
+                *nearest(reference, c, self.max_correspondence_m),
+                self.trim_factor,
+                self.min_trim_m,
+            )
             if i.size < self.min_inliers:
                 return self._result(T_init, P_init.copy(), False, k, int(i.size), float("inf"))
             q_prev, q = q, closed_form(n[i], r[j])
@@ -148,16 +144,39 @@ class PointToPointICP(_ICPBase):
         return self._result(q, cov, converged, k, int(i.size), rms)
 
 
+@njit(cache=True, error_model="numpy")
+def _trim_point_pairs(
+    r: FloatArray,
+    c: FloatArray,
+    i: IntArray,
+    j: IntArray,
+    trim_factor: float,
+    min_trim_m: float,
+) -> tuple[IntArray, IntArray]:
+    """The pairs (i, j) with |r_j - c_i| <= max(trim_factor * median |r_j - c_i|, min_trim_m)."""
+    d2 = np.empty(i.shape[0])
+    for k in range(i.shape[0]):
+        d2[k] = (r[j[k], 0] - c[i[k], 0]) ** 2 + (r[j[k], 1] - c[i[k], 1]) ** 2
+    if not i.shape[0]:
+        return i, j
+    trim = max(trim_factor * np.sqrt(np.median(d2)), min_trim_m)
+    keep = d2 <= trim * trim
+    return i[keep], j[keep]
+
+
+@njit(cache=True, error_model="numpy")
 def closed_form(n: FloatArray, a: FloatArray) -> Array:
     """argmin_q sum |a_i - q (+) n_i|^2 in closed form (the 2-D case of Arun/Umeyama)."""
-    n_mean, a_mean = n.mean(axis=0), a.mean(axis=0)
-    n0, a0 = n - n_mean, a - a_mean
-    sin_sum = float(np.sum(n0[:, 0] * a0[:, 1] - n0[:, 1] * a0[:, 0]))
-    cos_sum = float(np.sum(n0[:, 0] * a0[:, 0] + n0[:, 1] * a0[:, 1]))
-    theta = float(np.arctan2(sin_sum, cos_sum))
+    N = n.shape[0]
+    n_x, n_y, a_x, a_y = n[:, 0].sum() / N, n[:, 1].sum() / N, a[:, 0].sum() / N, a[:, 1].sum() / N
+    sin_sum = cos_sum = 0.0
+    for k in range(N):
+        n0_x, n0_y, a0_x, a0_y = n[k, 0] - n_x, n[k, 1] - n_y, a[k, 0] - a_x, a[k, 1] - a_y
+        sin_sum += n0_x * a0_y - n0_y * a0_x
+        cos_sum += n0_x * a0_x + n0_y * a0_y
+    theta = np.arctan2(sin_sum, cos_sum)
     c, s = np.cos(theta), np.sin(theta)
-    t = a_mean - np.array([c * n_mean[0] - s * n_mean[1], s * n_mean[0] + c * n_mean[1]])
-    return np.array([t[0], t[1], theta])
+    return np.array([a_x - (c * n_x - s * n_y), a_y - (s * n_x + c * n_y), theta])
 
 
 class PointToLineICP(_ICPBase):
@@ -180,39 +199,79 @@ class PointToLineICP(_ICPBase):
         if len(reference) < 3 or len(new) < 3:
             return self._result(T_init, P_init.copy(), False, 0, 0, float("inf"))
         normals, r, n = reference.normals, reference.xy, new.xy
-        P_r = reference.cov
-        P_n = new_cov_components(new)
         q = T_init.copy()
         converged = False
         settle = Settling(self.epsilon_xy_m, self.epsilon_theta_rad)
         for k in range(1, self.max_iterations + 1):
-            c, u, v = compound(q, n)
-            i, j = self._nearest(reference, c)
-            ok = np.isfinite(normals[j, 0])
-            i, j = i[ok], j[ok]
-            nx, ny = normals[j, 0], normals[j, 1]
-            d = r[j] - c[i]
-            e = nx * d[:, 0] + ny * d[:, 1]  # n_j^T (r_j - c_i) [m]
-            # sigma_i^2 = n^T (P_rj + R P_ni R^T) n
-            p_xx, p_xy, p_yy = rotate_cov(float(q[2]), P_n[0][i], P_n[1][i], P_n[2][i])
-            p_xx, p_xy, p_yy = p_xx + P_r[j, 0, 0], p_xy + P_r[j, 0, 1], p_yy + P_r[j, 1, 1]
-            var = nx * nx * p_xx + 2.0 * nx * ny * p_xy + ny * ny * p_yy
-            z = np.abs(e) / np.sqrt(var)
-            if i.size:
-                scale = max(_MAD_TO_SIGMA * float(np.median(z)), 1.0)
-                keep = z <= self.trim_factor * scale
-                i, j, e, var, d = i[keep], j[keep], e[keep], var[keep], d[keep]
-                nx, ny = nx[keep], ny[keep]
-            if i.size < self.min_inliers:
-                return self._result(T_init, P_init.copy(), False, k, int(i.size), float("inf"))
-            H, g, chi2 = normal_equations_line(nx, ny, u[i], v[i], 1.0 / var, e)
+            c, _, _ = compound(q, n)
+            i, j = nearest(reference, c, self.max_correspondence_m)
+            H, g, chi2, pairs, rms_m = _line_normal_equations(
+                r, normals, reference.cov, n, new.cov, q, i, j, self.trim_factor
+            )
+            if pairs < self.min_inliers:
+                return self._result(T_init, P_init.copy(), False, k, pairs, float("inf"))
             q_prev, q = q, q + solve_step(H, g)
             q[2] = wrap_angle(q[2])
             final = settle(q_prev, q)
             if final is not None:
                 q, converged = final, True
                 break
-        cov_q = hessian_covariance(H, chi2, int(i.size), float(q[2]), s2_min=1.0)
+        cov_q = hessian_covariance(H, chi2, pairs, float(q[2]), s2_min=1.0)
         # error: the Euclidean RMS of the pairs, like the other matchers
-        rms = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
-        return self._result(q, cov_q, converged, k, int(i.size), rms)
+        return self._result(q, cov_q, converged, k, pairs, rms_m)
+
+
+@njit(cache=True, error_model="numpy")
+def _line_normal_equations(
+    r: FloatArray,
+    normals: FloatArray,
+    P_r: FloatArray,
+    n: FloatArray,
+    P_n: FloatArray,
+    q: Array,
+    i: IntArray,
+    j: IntArray,
+    trim_factor: float,
+) -> tuple[Array, Array, float, int, float]:
+    """Normal equations of the pairs (n_i, r_j) whose normal is defined, after trimming.
+
+    r, normals: (M, 2) reference points [m] and unit normals (NaN: undefined); P_r,
+    P_n: (M, 2, 2), (N, 2, 2) point covariances [m^2]; q: q_k. The residual is
+    e = n_j^T (r_j - c_i) with sigma^2 = n^T (P_rj + R P_ni R^T) n; pairs with
+    |e| / sigma > trim_factor * max(1.4826 median(|e| / sigma), 1) are dropped.
+    Returns H, g, chi2, the number of pairs kept and their Euclidean RMS [m].
+    """
+    cos_q, sin_q = np.cos(q[2]), np.sin(q[2])
+    K = i.shape[0]
+    e, var, z = np.empty(K), np.empty(K), np.empty(K)
+    uv, dd = np.empty((K, 2)), np.empty(K)
+    j_ok = np.empty(K, np.intp)
+    m = 0
+    for k in range(K):
+        jj, ii = j[k], i[k]
+        n_x, n_y = normals[jj, 0], normals[jj, 1]
+        if not np.isfinite(n_x):
+            continue
+        c_x, c_y, uv[m, 0], uv[m, 1] = compound_point(q, cos_q, sin_q, n[ii, 0], n[ii, 1])
+        d_x, d_y = r[jj, 0] - c_x, r[jj, 1] - c_y
+        e[m] = n_x * d_x + n_y * d_y  # n_j^T (r_j - c_i) [m]
+        p_xx, p_xy, p_yy = rotate_cov_point(
+            cos_q, sin_q, P_n[ii, 0, 0], P_n[ii, 0, 1], P_n[ii, 1, 1]
+        )
+        p_xx, p_xy, p_yy = p_xx + P_r[jj, 0, 0], p_xy + P_r[jj, 0, 1], p_yy + P_r[jj, 1, 1]
+        var[m] = n_x * n_x * p_xx + 2.0 * n_x * n_y * p_xy + n_y * n_y * p_yy
+        z[m] = np.abs(e[m]) / np.sqrt(var[m])
+        dd[m], j_ok[m] = d_x * d_x + d_y * d_y, jj
+        m += 1
+    H, g, chi2, pairs, d2 = np.zeros((3, 3)), np.zeros(3), 0.0, 0, 0.0
+    if not m:
+        return H, g, chi2, pairs, np.inf
+    limit = trim_factor * max(_MAD_TO_SIGMA * np.median(z[:m]), 1.0)
+    for k in range(m):
+        if z[k] <= limit:
+            n_x, n_y = normals[j_ok[k], 0], normals[j_ok[k], 1]
+            chi2 += add_line_pair(H, g, n_x, n_y, uv[k, 0], uv[k, 1], 1.0 / var[k], e[k])
+            pairs += 1
+            d2 += dd[k]
+    rms_m = np.sqrt(d2 / pairs) if pairs else np.inf
+    return symmetrise_upper(H), g, chi2, pairs, rms_m

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from slam.covariance import solve_step
@@ -44,6 +45,7 @@ from slam.matching.associate import compound
 from slam.matching.mbicp import FloatArray, IntArray, MbICPMatcher, metric_normal_equations
 
 
+@njit(cache=True, error_model="numpy")
 def helix_distance(q0: Array, p: FloatArray, n: FloatArray, L_m: float) -> FloatArray:
     """d_qh(q0, h_i) = ||q_c - q0|| (eq. 12) for each association (p_i, n_i) [m].
 
@@ -53,29 +55,31 @@ def helix_distance(q0: Array, p: FloatArray, n: FloatArray, L_m: float) -> Float
     theta_0 with n' = R(theta_0) n (so d = 0); it is linearised (eq. 10) about phi_i,
     the projection of q0 onto the cylinder of the helix (eq. 11).
     """
-    x0, y0, th0 = float(q0[0]), float(q0[1]), float(q0[2])
-    cs, sn = np.cos(th0), np.sin(th0)
-    nx = cs * n[:, 0] - sn * n[:, 1]  # n' = R(theta_0) n
-    ny = sn * n[:, 0] + cs * n[:, 1]
-    w_x, w_y = p[:, 0] - x0, p[:, 1] - y0
+    cs, sn = np.cos(q0[2]), np.sin(q0[2])
     a = L_m * L_m
-    b = w_x * nx + w_y * ny  # eq. (9) coefficients (with d = 0 in phi)
-    c = w_x * ny - w_y * nx
-    # eq. (11): h's translation is p + |n| (cos, sin)(phi + beta), beta the angle of
-    # -n', so phi_i = angle(T0 - p) - beta (on the turn of the helix nearest q0); its
-    # cosine and sine are b / rho and -c / rho with rho = |T0 - p| |n'|
-    rho = np.hypot(w_x, w_y) * np.hypot(nx, ny)
-    rho = np.where(rho > 0.0, rho, 1.0)
-    cos_i, sin_i = b / rho, -c / rho
-    phi_i = np.arctan2(sin_i, cos_i)
-    # eq. (10): one Newton step on eq. (9) from phi_i; its denominator, half the
-    # curvature there, is a + (b^2 + c^2) / rho > 0: the step goes towards a minimum
-    phi = ((phi_i * b - c) * cos_i - (phi_i * c + b) * sin_i) / (a + b * cos_i - c * sin_i)
-    # q_c = h(phi) (eq. 5), and its metric distance to q0 (eqs. 6, 12)
-    cos_m, sin_m = np.cos(phi), np.sin(phi)
-    t_x = w_x - (cos_m * nx - sin_m * ny)  # T(phi) - T0 = p - R(phi) n' - T0
-    t_y = w_y - (sin_m * nx + cos_m * ny)
-    return np.sqrt(t_x * t_x + t_y * t_y + a * phi * phi)
+    out = np.empty(p.shape[0])
+    for i in range(p.shape[0]):
+        nx = cs * n[i, 0] - sn * n[i, 1]  # n' = R(theta_0) n
+        ny = sn * n[i, 0] + cs * n[i, 1]
+        w_x, w_y = p[i, 0] - q0[0], p[i, 1] - q0[1]
+        b = w_x * nx + w_y * ny  # eq. (9) coefficients (with d = 0 in phi)
+        c = w_x * ny - w_y * nx
+        # eq. (11): h's translation is p + |n| (cos, sin)(phi + beta), beta the angle of
+        # -n', so phi_i = angle(T0 - p) - beta (on the turn of the helix nearest q0); its
+        # cosine and sine are b / rho and -c / rho with rho = |T0 - p| |n'|
+        rho = np.hypot(w_x, w_y) * np.hypot(nx, ny)
+        rho = rho if rho > 0.0 else 1.0
+        cos_i, sin_i = b / rho, -c / rho
+        phi_i = np.arctan2(sin_i, cos_i)
+        # eq. (10): one Newton step on eq. (9) from phi_i; its denominator, half the
+        # curvature there, is a + (b^2 + c^2) / rho > 0: the step goes towards a minimum
+        phi = ((phi_i * b - c) * cos_i - (phi_i * c + b) * sin_i) / (a + b * cos_i - c * sin_i)
+        # q_c = h(phi) (eq. 5), and its metric distance to q0 (eqs. 6, 12)
+        cos_m, sin_m = np.cos(phi), np.sin(phi)
+        t_x = w_x - (cos_m * nx - sin_m * ny)  # T(phi) - T0 = p - R(phi) n' - T0
+        t_y = w_y - (sin_m * nx + cos_m * ny)
+        out[i] = np.sqrt(t_x * t_x + t_y * t_y + a * phi * phi)
+    return out
 
 
 def ida_select(

@@ -17,10 +17,10 @@ L^2) of a radial one: far points may move a lot under a small rotation.
 Each iteration k (seed 000, section I, steps 1-2):
 
 1. c_i = q_k (+) n_i; each c_i's closest reference point r_j under d_ap (eq. 1),
-   among its `candidates` Euclidean nearest (k-d tree; d_ap <= |delta|, so the search
-   reaches max_correspondence_m * sqrt(1 + rho_max^2 / L^2); the candidates are
-   re-ranked, not searched again, until some c_i moved requery_m); pairs with
-   d_ap > max_correspondence_m are dropped (the authors' Br).
+   among its `candidates` Euclidean nearest (a neighbour grid query; d_ap <= |delta|,
+   so the search reaches max_correspondence_m * sqrt(1 + rho_max^2 / L^2); the
+   candidates are re-ranked, not searched again, until some c_i moved requery_m);
+   pairs with d_ap > max_correspondence_m are dropped (the authors' Br).
 2. Outliers: the trim_fraction of pairs with the largest d_ap are dropped (the
    authors' trimmed `filter`); the IDA matcher (slam.matching.ida) replaces this step.
 3. q_min = argmin sum_i d_ap(r_j, q (+) c_i)^2 with q (+) c ~ c + (x - theta c_y,
@@ -29,7 +29,7 @@ Each iteration k (seed 000, section I, steps 1-2):
 
 As in seed 000's experiments this is the standard MbICP: the refinements of the MbICP
 paper (projection filter, interpolation between reference points) are left out. The
-candidates come from a k-d tree instead of the authors' window of bearings (Bw), so
+candidates come from a neighbour search instead of the authors' window of bearings (Bw), so
 the reference may be any point set (a local map too); convergence is associate.Settling
 instead of the authors' two consecutive small steps; P_init is not used.
 
@@ -45,11 +45,17 @@ offset along a wall as information); tests/test_matching_mbicp.py states the fac
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from slam.covariance import hessian_covariance, normal_equations_point, solve_step
+from slam.covariance import (
+    hessian_covariance,
+    normal_equations_point,
+    solve_step,
+    symmetrise_upper,
+)
 from slam.geometry import Array, compose, wrap_angle
-from slam.matching.associate import Settling, compound, validate_pose_inputs
+from slam.matching.associate import Settling, compound, reference_model, validate_pose_inputs
 from slam.matching.base import MatchResult, failed_result
 from slam.scan import Points2D
 
@@ -63,14 +69,31 @@ def metric_weights(r: FloatArray, L_m: float) -> tuple[FloatArray, FloatArray, F
     return 1.0 - r[:, 1] ** 2 / K, r[:, 0] * r[:, 1] / K, 1.0 - r[:, 0] ** 2 / K
 
 
-def metric_distance_sq(r: FloatArray, c: FloatArray, L_m: float) -> FloatArray:
-    """d_ap(r, c)^2 [m^2] (MbICP's linearisation of seed 000 eq. 6); r, c: (..., 2)."""
-    d_x, d_y = c[..., 0] - r[..., 0], c[..., 1] - r[..., 1]
-    cross = d_x * r[..., 1] - d_y * r[..., 0]
-    K = r[..., 0] ** 2 + r[..., 1] ** 2 + L_m * L_m
+@njit(cache=True, error_model="numpy")
+def metric_distance_sq_point(r_x: float, r_y: float, c_x: float, c_y: float, L_m: float) -> float:
+    """d_ap(r, c)^2 [m^2] of one pair (MbICP's linearisation of seed 000 eq. 6)."""
+    d_x, d_y = c_x - r_x, c_y - r_y
+    cross = d_x * r_y - d_y * r_x
+    K = r_x * r_x + r_y * r_y + L_m * L_m
     return d_x * d_x + d_y * d_y - cross * cross / K
 
 
+@njit(cache=True, error_model="numpy")
+def _metric_distance_sq(r: FloatArray, c: FloatArray, L_m: float) -> FloatArray:
+    out = np.empty(r.shape[0])
+    for i in range(r.shape[0]):
+        out[i] = metric_distance_sq_point(r[i, 0], r[i, 1], c[i, 0], c[i, 1], L_m)
+    return out
+
+
+def metric_distance_sq(r: ArrayLike, c: ArrayLike, L_m: float) -> FloatArray:
+    """d_ap(r, c)^2 [m^2] (metric_distance_sq_point); r, c: (..., 2), broadcast."""
+    r_b, c_b = np.broadcast_arrays(np.asarray(r, np.float64), np.asarray(c, np.float64))
+    d2 = _metric_distance_sq(r_b.reshape(-1, 2), c_b.reshape(-1, 2), L_m)
+    return d2.reshape(r_b.shape[:-1])
+
+
+@njit(cache=True, error_model="numpy")
 def metric_normal_equations(r: FloatArray, c: FloatArray, L_m: float) -> tuple[Array, Array]:
     """H (3, 3) and g (3,) of seed 000 eq. (2) in the metric, for paired points r_i, c_i.
 
@@ -81,17 +104,27 @@ def metric_normal_equations(r: FloatArray, c: FloatArray, L_m: float) -> tuple[A
     rank-one term per pair: H = sum J^T J - s s^T / K, g = sum J^T e - s (m^T e) / K,
     s = J^T m. Both are sums over the pairs (IDA subtracts the pairs it drops).
     """
-    N = r.shape[0]
-    u, v = -c[:, 1], c[:, 0]
-    e_x, e_y = r[:, 0] - c[:, 0], r[:, 1] - c[:, 1]
-    m_x, m_y = r[:, 1], -r[:, 0]
-    k = 1.0 / np.sqrt(m_x * m_x + m_y * m_y + L_m * L_m)
-    S = np.column_stack((m_x * k, m_y * k, (u * m_x + v * m_y) * k))  # s / sqrt(K)
-    t = (m_x * e_x + m_y * e_y) * k
-    s_u, s_v = float(u.sum()), float(v.sum())
-    H = np.array([[N, 0.0, s_u], [0.0, N, s_v], [s_u, s_v, float(u @ u + v @ v)]]) - S.T @ S
-    g = np.array([float(e_x.sum()), float(e_y.sum()), float(u @ e_x + v @ e_y)]) - S.T @ t
-    return H, g
+    H, SS, g, St = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3), np.zeros(3)
+    S = np.empty(3)
+    for i in range(r.shape[0]):
+        u, v = -c[i, 1], c[i, 0]
+        e_x, e_y = r[i, 0] - c[i, 0], r[i, 1] - c[i, 1]
+        m_x, m_y = r[i, 1], -r[i, 0]
+        k = 1.0 / np.sqrt(m_x * m_x + m_y * m_y + L_m * L_m)
+        S[0], S[1], S[2] = m_x * k, m_y * k, (u * m_x + v * m_y) * k  # s / sqrt(K)
+        t = (m_x * e_x + m_y * e_y) * k
+        H[0, 2] += u
+        H[1, 2] += v
+        H[2, 2] += u * u + v * v
+        g[0] += e_x
+        g[1] += e_y
+        g[2] += u * e_x + v * e_y
+        for a in range(3):
+            St[a] += S[a] * t
+            for b in range(a, 3):
+                SS[a, b] += S[a] * S[b]
+    H[0, 0] = H[1, 1] = r.shape[0]
+    return symmetrise_upper(H) - symmetrise_upper(SS), g - St
 
 
 def metric_step(r: FloatArray, c: FloatArray, L_m: float) -> Array:
@@ -105,7 +138,7 @@ class MbICPMatcher:
     L_m [m]: the length of the metric (eq. 6). max_correspondence_m [m]: the largest
     d_ap of a pair. candidates: Euclidean nearest reference points ranked by d_ap per
     new point. trim_fraction: share of the pairs with the largest d_ap dropped per
-    iteration (0 keeps all). requery_m [m]: the k-d tree is queried again once some
+    iteration (0 keeps all). requery_m [m]: the neighbours are queried again once some
     c_i moved this far since the last query; until then its candidates are re-ranked.
     """
 
@@ -146,7 +179,7 @@ class MbICPMatcher:
         if len(reference) < 3 or len(new) < 3:
             return failed_result(self.name, T_init, P_init, 0, 0)
         r, n = reference.xy, new.xy
-        r_pad = np.vstack((r, np.zeros((1, 2))))  # a k-d tree miss gathers this row
+        ref = reference_model(reference)
         rho_max = float(np.sqrt(np.max(np.sum(r * r, axis=1))))
         reach_m = self.max_correspondence_m * np.sqrt(1.0 + rho_max**2 / self.L_m**2)
         K = min(self.candidates, len(reference))
@@ -158,10 +191,9 @@ class MbICPMatcher:
         for k in range(1, self.max_iterations + 1):
             c, _, _ = compound(q, n)  # c_i = q_k (+) n_i
             if np.max(np.sum((c - c_query) ** 2, axis=1)) > self.requery_m**2:
-                dist, idx = reference.tree.query(c, k=K, distance_upper_bound=reach_m)
-                idx, c_query = idx.reshape(n.shape[0], K), c
-                miss = np.isinf(dist).reshape(idx.shape)
-            i, a, d2 = self._associate(r_pad, idx, miss, c)
+                dist, idx = ref.neighbours(c, K, reach_m)
+                miss, c_query = np.isinf(dist), c
+            i, a, d2 = self._associate(ref.xy_pad, idx, miss, c)
             i, a, q_min = self._select(a, n[i], c[i], i, d2, q)
             if i.size < self.min_inliers:
                 return failed_result(self.name, T_init, P_init, k, int(i.size))
@@ -177,15 +209,10 @@ class MbICPMatcher:
     ) -> tuple[IntArray, FloatArray, FloatArray]:
         """(i, a_i, d_ap^2): c_i's d_ap-closest partner a_i, d_ap <= max_correspondence_m.
 
-        r_pad: (M + 1, 2) reference points and the k-d tree's padding row; idx, miss:
+        r_pad: (M + 1, 2) reference points and the neighbour query's padding row; idx, miss:
         (N, K) the candidates of each c_i and which of them are missing.
         """
-        D2 = metric_distance_sq(r_pad[idx], c[:, None, :], self.L_m)  # eq. (1)
-        D2[miss] = np.inf
-        best = np.argmin(D2, axis=1)
-        d2 = D2[np.arange(c.shape[0]), best]
-        i = np.flatnonzero(d2 <= self.max_correspondence_m**2)
-        return i, r_pad[idx[i, best[i]]], d2[i]
+        return _metric_associate(r_pad, idx, miss, c, self.L_m, self.max_correspondence_m)
 
     def _select(
         self, a: FloatArray, n: FloatArray, c: FloatArray, i: IntArray, d2: FloatArray, q: Array
@@ -218,3 +245,30 @@ class MbICPMatcher:
             error=float(np.sqrt(np.mean(np.sum(e * e, axis=1)))),
             method=self.name,
         )
+
+
+@njit(cache=True, error_model="numpy")
+def _metric_associate(
+    r_pad: FloatArray,
+    idx: IntArray,
+    miss: NDArray[np.bool_],
+    c: FloatArray,
+    L_m: float,
+    max_correspondence_m: float,
+) -> tuple[IntArray, FloatArray, FloatArray]:
+    """MbICPMatcher._associate: the closest candidate under d_ap (eq. 1), within the bound."""
+    i, a, d2 = np.empty(c.shape[0], np.intp), np.empty((c.shape[0], 2)), np.empty(c.shape[0])
+    pairs = 0
+    for ic in range(c.shape[0]):
+        b, D2_b = -1, np.inf
+        for k in range(idx.shape[1]):
+            if not miss[ic, k]:
+                r = r_pad[idx[ic, k]]
+                D2 = metric_distance_sq_point(r[0], r[1], c[ic, 0], c[ic, 1], L_m)
+                if D2 < D2_b:
+                    b, D2_b = k, D2
+        if b >= 0 and D2_b <= max_correspondence_m**2:
+            i[pairs], d2[pairs] = ic, D2_b
+            a[pairs] = r_pad[idx[ic, b]]
+            pairs += 1
+    return i[:pairs], a[:pairs], d2[:pairs]

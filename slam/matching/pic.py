@@ -37,7 +37,7 @@ outcome: recovery, NEES, corridor degeneracy):
 * q_min of each association set is one Gauss-Newton step from q_k (eqs. 8-9);
   re-associating until the correction is below epsilon reaches the same fixed point.
   A cycle among a few association sets counts as settled (associate.Settling).
-* The k-d tree is queried again only when some c_i has moved more than requery_m since
+* The neighbours are queried again only when some c_i has moved more than requery_m since
   the last query; otherwise its candidate lists are re-scored at the new q_k.
 * MatchResult.error is the RMS distance of c_i to a_i's line (to a_i where a_i is not
   on one): the offset along a wall to the nearest sample is sampling, not misfit.
@@ -48,13 +48,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from slam.covariance import (
+    add_point_pair,
     hessian_covariance,
     hessian_covariance_params,
-    normal_equations_point,
     solve_step,
+    symmetrise_upper,
     tangent_to_params,
 )
 from slam.geometry import Array, wrap_angle
@@ -62,49 +64,20 @@ from slam.matching.associate import (
     Settling,
     chi2_2dof,
     compound,
-    new_cov_components,
+    compound_point,
     reference_model,
-    rotate_cov,
     validate_pose_inputs,
 )
 from slam.matching.base import MatchResult, failed_result
-from slam.scan import Points2D
+from slam.scan import Points2D, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class _Pairs:
-    """The ICNN associations of one iteration, as flat arrays over the pairs."""
-
-    e_x: FloatArray  # e_i = a_i - c_i [m]
-    e_y: FloatArray
-    u: FloatArray  # theta column of Jq [m]
-    v: FloatArray
-    w_xx: FloatArray  # P_ei^-1, measurement noise only [1/m^2]
-    w_xy: FloatArray
-    w_yy: FloatArray
-    prior_w: tuple[FloatArray, FloatArray, FloatArray] | None  # with Jq Pq Jq^T (eq. 3)
-    t_x: FloatArray  # direction of a_i's line, 0 if a_i is not on one
-    t_y: FloatArray
-
-    @property
-    def count(self) -> int:
-        return int(self.e_x.shape[0])
-
-    @property
-    def rms_m(self) -> float:
-        """RMS distance of c_i to a_i's line (to a_i itself where a_i is not on one) [m]."""
-        if not self.count:
-            return float("inf")
-        along = self.e_x * self.t_x + self.e_y * self.t_y
-        return float(np.sqrt(max(np.mean(self.e_x**2 + self.e_y**2 - along**2), 0.0)))
 
 
 class PICMatcher:
     """Probabilistic iterative correspondence, seed 003 Algorithm 1 (see module doc).
 
-    max_correspondence_m [m]: radius of the k-d tree candidate search; no pair is
+    max_correspondence_m [m]: radius of the candidate search; no pair is
     farther apart however large P_init is, so it bounds the initial error pIC recovers.
     candidates: the k nearest reference points examined per new point.
     confidence: alpha of the chi2_{2,alpha} compatibility gate.
@@ -157,8 +130,7 @@ class PICMatcher:
             return failed_result(self.name, T_init, P_init, 0, 0, float("inf"))
         ref = reference_model(reference)
         rows = ref.surface.rows
-        n = new.xy
-        P_n = new_cov_components(new)
+        n, P_n = new.xy, new.cov
         reach_m = float(np.max(np.hypot(n[:, 0], n[:, 1])))
         q = T_init.copy()
         q[2] = wrap_angle(q[2])
@@ -168,29 +140,19 @@ class PICMatcher:
         converged = refining = False
         settle = Settling(self.epsilon_xy_m, self.epsilon_theta_rad)
         for k in range(1, self.max_iterations + 1):
-            c, u, v = compound(q, n)  # c_i = q_k (+) n_i
             if k == 1 or _moved_m(q, q_query, reach_m) > self.requery_m:
-                dist, idx = ref.tree.query(
-                    c, k=self.candidates, distance_upper_bound=self.max_correspondence_m
-                )
-                idx = idx.reshape(n.shape[0], -1)
-                miss, q_query = np.isinf(dist).reshape(idx.shape), q
-            pairs = self._associate(
-                rows, idx, miss, c, u, v, rotate_cov(q[2], *P_n), Pq, not refining
+                c, _, _ = compound(q, n)  # c_i = q_k (+) n_i
+                dist, idx = ref.neighbours(c, self.candidates, self.max_correspondence_m)
+                miss, q_query = np.isinf(dist), q
+            # ICNN and eq. (8): H and chi2 of the measurement noise alone (eq. 10 and
+            # the tests); in stage 1 also H_1, g_1 with eq. (3)'s weights as published
+            H, g, chi2, H_1, g_1, pairs, rms_m = _icnn_normal_equations(
+                rows, idx, miss, n, P_n, q, Pq, self.gate, not refining
             )
-            if pairs.count < self.min_inliers:
-                return failed_result(self.name, T_init, P_init, k, pairs.count, pairs.rms_m)
-            # eq. (8): H and chi2 of the measurement noise alone (eq. 10 and the tests)
-            H, g, chi2 = normal_equations_point(
-                pairs.u, pairs.v, pairs.w_xx, pairs.w_xy, pairs.w_yy, pairs.e_x, pairs.e_y
-            )
-            if pairs.prior_w is not None:  # stage 1 steps with eq. (3) as published
-                H_1, g_1, _ = normal_equations_point(
-                    pairs.u, pairs.v, *pairs.prior_w, pairs.e_x, pairs.e_y
-                )
-                dq = _step(H_1, g_1, q, prior)
-            else:
-                dq = _step(H, g, q, prior)  # eq. (9): one Gauss-Newton step towards q_min
+            if pairs < self.min_inliers:
+                return failed_result(self.name, T_init, P_init, k, pairs, rms_m)
+            # eq. (9): one Gauss-Newton step towards q_min
+            dq = _step(H if refining else H_1, g if refining else g_1, q, prior)
             q_prev, q = q, q + dq
             q[2] = wrap_angle(q[2])
             final = settle(q_prev, q)
@@ -201,76 +163,17 @@ class PICMatcher:
                 # stage 2: the step is inside the 1-sigma ellipsoid of the measurement
                 # noise, H^-1 (not s^2 H^-1: while pairs are still wrong s^2 is large)
                 refining = True
-                Pq = hessian_covariance_params(H, chi2, 2 * pairs.count, s2_min=1.0)
+                Pq = hessian_covariance_params(H, chi2, 2 * pairs, s2_min=1.0)
                 settle = Settling(self.epsilon_xy_m, self.epsilon_theta_rad)
         return MatchResult(
             T_ref_new=q,
             # eq. (10): measurement noise only, the prior Pq is not in H
-            covariance=hessian_covariance(H, chi2, 2 * pairs.count, float(q[2]), s2_min=1.0),
+            covariance=hessian_covariance(H, chi2, 2 * pairs, float(q[2]), s2_min=1.0),
             converged=converged,
             iterations=k,
-            inliers=pairs.count,
-            error=pairs.rms_m,
+            inliers=pairs,
+            error=rms_m,
             method=self.name,
-        )
-
-    def _associate(
-        self,
-        rows: FloatArray,
-        idx: NDArray[np.intp],
-        miss: NDArray[np.bool_],
-        c: FloatArray,
-        u: FloatArray,
-        v: FloatArray,
-        P_n: tuple[FloatArray, FloatArray, FloatArray],
-        Pq: Array,
-        prior_in_weights: bool,
-    ) -> _Pairs:
-        """ICNN over each c_i's candidates idx (N, K): a_i = argmin D^2_M within the gate.
-
-        rows: Surface rows (x, y, P_xx, P_xy, P_yy, t_x, t_y); P_n: Jn P_ni Jn^T (N,).
-        prior_in_weights: also return eq. (3)'s weights with Jq Pq Jq^T (stage 1).
-        """
-        n_xx, n_xy, n_yy = P_n
-        # Jq Pq Jq^T with Jq = [[1, 0, u], [0, 1, v]]
-        q_xx = Pq[0, 0] + 2.0 * u * Pq[0, 2] + u * u * Pq[2, 2]
-        q_xy = Pq[0, 1] + u * Pq[1, 2] + v * Pq[0, 2] + u * v * Pq[2, 2]
-        q_yy = Pq[1, 1] + 2.0 * v * Pq[1, 2] + v * v * Pq[2, 2]
-        R = rows[idx]  # (N, K, 7)
-        d_x = R[..., 0] - c[:, 0, None]  # r_j - c_i
-        d_y = R[..., 1] - c[:, 1, None]
-        # eq. (3): P = P_rj + Jq Pq Jq^T + Jn P_ni Jn^T, inverted in closed form
-        g_xx = R[..., 2] + (n_xx + q_xx)[:, None]
-        g_xy = R[..., 3] + (n_xy + q_xy)[:, None]
-        g_yy = R[..., 4] + (n_yy + q_yy)[:, None]
-        D2 = (g_yy * d_x * d_x - 2.0 * g_xy * d_x * d_y + g_xx * d_y * d_y) / (
-            g_xx * g_yy - g_xy * g_xy
-        )
-        D2[miss] = np.inf  # no candidate (the padding row is out of reach anyway)
-        best = np.argmin(D2, axis=1)
-        i = np.flatnonzero(D2[np.arange(idx.shape[0]), best] <= self.gate)
-        b = best[i]
-        # weights of the cost: P_ei = P_ai + Jn P_ni Jn^T (measurement noise)
-        p_xx = R[i, b, 2] + n_xx[i]
-        p_xy = R[i, b, 3] + n_xy[i]
-        p_yy = R[i, b, 4] + n_yy[i]
-        det = p_xx * p_yy - p_xy * p_xy
-        prior_w = None
-        if prior_in_weights:  # and with Jq Pq Jq^T, eq. (3) as published
-            G_xx, G_xy, G_yy = g_xx[i, b], g_xy[i, b], g_yy[i, b]
-            G_det = G_xx * G_yy - G_xy * G_xy
-            prior_w = (G_yy / G_det, -G_xy / G_det, G_xx / G_det)
-        return _Pairs(
-            e_x=d_x[i, b],  # e_i = a_i - q_k (+) n_i (eq. 1)
-            e_y=d_y[i, b],
-            u=u[i],
-            v=v[i],
-            w_xx=p_yy / det,
-            w_xy=-p_xy / det,
-            w_yy=p_xx / det,
-            prior_w=prior_w,
-            t_x=R[i, b, 5],
-            t_y=R[i, b, 6],
         )
 
 
@@ -293,3 +196,67 @@ def _moved_m(q: Array, q_ref: Array, reach_m: float) -> float:
     """Bound on how far any q (+) n_i moved from q_ref (+) n_i, |n_i| <= reach_m [m]."""
     dtheta = abs(float(wrap_angle(q[2] - q_ref[2])))
     return float(np.hypot(q[0] - q_ref[0], q[1] - q_ref[1])) + dtheta * reach_m
+
+
+@njit(cache=True, error_model="numpy")
+def _icnn_normal_equations(
+    rows: FloatArray,
+    idx: NDArray[np.intp],
+    miss: NDArray[np.bool_],
+    n: FloatArray,
+    P_n: FloatArray,
+    q: Array,
+    Pq: Array,
+    gate: float,
+    with_prior: bool,
+) -> tuple[Array, Array, float, Array, Array, int, float]:
+    """One iteration's ICNN associations and their normal equations (eqs. 1, 3, 8).
+
+    rows: Surface rows (x, y, P_xx, P_xy, P_yy, t_x, t_y); idx, miss: (N, K) each
+    c_i's candidates and which are missing; n: (N, 2) new points [m], P_n:
+    (N, 2, 2) their covariances [m^2]; q: q_k; Pq: (3, 3) in the plain parameters.
+    a_i = argmin D^2_M(r_j, c_i) over the candidates within the gate chi2_{2,alpha}.
+    Returns H, g, chi2 weighted by the measurement noise P_ei = P_ai + Jn P_ni Jn^T;
+    H_1, g_1 weighted by eq. (3) with Jq Pq Jq^T (zero unless with_prior); the number
+    of pairs; the RMS distance of c_i to a_i's line (to a_i where a_i is on none) [m].
+    """
+    H, g, H_1, g_1 = np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros(3)
+    chi2, pairs, off2 = 0.0, 0, 0.0
+    cos_q, sin_q = np.cos(q[2]), np.sin(q[2])
+    for i in range(n.shape[0]):
+        c_x, c_y, u, v = compound_point(q, cos_q, sin_q, n[i, 0], n[i, 1])  # c_i = q (+) n_i
+        n_xx, n_xy, n_yy = rotate_cov_point(cos_q, sin_q, P_n[i, 0, 0], P_n[i, 0, 1], P_n[i, 1, 1])
+        # Jq Pq Jq^T with Jq = [[1, 0, u], [0, 1, v]]
+        q_xx = Pq[0, 0] + 2.0 * u * Pq[0, 2] + u * u * Pq[2, 2]
+        q_xy = Pq[0, 1] + u * Pq[1, 2] + v * Pq[0, 2] + u * v * Pq[2, 2]
+        q_yy = Pq[1, 1] + 2.0 * v * Pq[1, 2] + v * v * Pq[2, 2]
+        b, D2_b = -1, np.inf
+        for k in range(idx.shape[1]):
+            if miss[i, k]:
+                continue
+            r = rows[idx[i, k]]
+            d_x, d_y = r[0] - c_x, r[1] - c_y  # r_j - c_i
+            # eq. (3): P = P_rj + Jq Pq Jq^T + Jn P_ni Jn^T, inverted in closed form
+            g_xx, g_xy, g_yy = r[2] + (n_xx + q_xx), r[3] + (n_xy + q_xy), r[4] + (n_yy + q_yy)
+            D2 = (g_yy * d_x * d_x - 2.0 * g_xy * d_x * d_y + g_xx * d_y * d_y) / (
+                g_xx * g_yy - g_xy * g_xy
+            )
+            if D2 < D2_b:
+                b, D2_b = k, D2
+        if b < 0 or not D2_b <= gate:
+            continue
+        a = rows[idx[i, b]]
+        e_x, e_y = a[0] - c_x, a[1] - c_y  # e_i = a_i - q_k (+) n_i (eq. 1)
+        # weights of the cost: P_ei = P_ai + Jn P_ni Jn^T (measurement noise)
+        p_xx, p_xy, p_yy = a[2] + n_xx, a[3] + n_xy, a[4] + n_yy
+        det = p_xx * p_yy - p_xy * p_xy
+        chi2 += add_point_pair(H, g, u, v, p_yy / det, -p_xy / det, p_xx / det, e_x, e_y)
+        if with_prior:  # and with Jq Pq Jq^T, eq. (3) as published
+            G_xx, G_xy, G_yy = a[2] + (n_xx + q_xx), a[3] + (n_xy + q_xy), a[4] + (n_yy + q_yy)
+            G_det = G_xx * G_yy - G_xy * G_xy
+            add_point_pair(H_1, g_1, u, v, G_yy / G_det, -G_xy / G_det, G_xx / G_det, e_x, e_y)
+        along = e_x * a[5] + e_y * a[6]
+        off2 += e_x * e_x + e_y * e_y - along * along
+        pairs += 1
+    rms_m = np.sqrt(max(off2 / pairs, 0.0)) if pairs else np.inf
+    return symmetrise_upper(H), g, chi2, symmetrise_upper(H_1), g_1, pairs, rms_m

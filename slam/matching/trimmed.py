@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from slam.covariance import hessian_covariance, normal_equations_point
 from slam.errors import ConfigError
 from slam.geometry import Array
-from slam.matching.associate import compound, validate_pose_inputs
+from slam.matching.associate import compound, nearest, validate_pose_inputs
 from slam.matching.base import MatchResult, failed_result
 from slam.matching.icp import closed_form
 from slam.scan import Points2D
@@ -151,17 +151,16 @@ def nearest_within(
     """Associate each new point with its nearest reference point within the bound.
 
     requery_m [m]: the last pairs are kept while no point moved more than this since
-    they were found (0: a k-d tree query at every call).
+    they were found (0: a neighbour query at every call).
     """
     last: list[tuple[FloatArray, IntArray, IntArray]] = []
 
     def associate(c: FloatArray) -> tuple[IntArray, IntArray]:
         if last and float(np.max(np.abs(c - last[0][0]))) <= requery_m:
             return last[0][1], last[0][2]
-        dist, idx = reference.tree.query(c, k=1, distance_upper_bound=max_correspondence_m)
-        i = np.flatnonzero(np.isfinite(dist))
-        last[:] = [(c, i, idx[i])]
-        return i, idx[i]
+        i, j = nearest(reference, c, max_correspondence_m)
+        last[:] = [(c, i, j)]
+        return i, j
 
     return associate
 

@@ -1,0 +1,43 @@
+"""The neighbour grid answers k-nearest queries exactly as a brute-force search does."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from slam.matching.kernels import Grid
+
+
+def _brute_force(xy: np.ndarray, points: np.ndarray, k: int, radius_m: float):
+    """k nearest by (distance, index), closer than radius_m; misses are (inf, M)."""
+    d = np.sqrt(((points[:, None, :] - xy[None, :, :]) ** 2).sum(axis=2))
+    order = np.lexsort((np.broadcast_to(np.arange(len(xy)), d.shape), d), axis=1)[:, :k]
+    d_k = np.take_along_axis(d, order, axis=1)
+    miss = d_k >= radius_m
+    return np.where(miss, np.inf, d_k), np.where(miss, len(xy), order)
+
+
+@pytest.mark.parametrize(("k", "radius_m"), [(1, 0.5), (4, 0.5), (8, 0.25), (4, 3.0)])
+def test_grid_query_matches_brute_force(k: int, radius_m: float) -> None:
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-5.0, 5.0, (400, 2))
+    xy[:100] = np.round(xy[:100], 1)  # ties: points on a 0.1 m lattice, some repeated
+    points = np.vstack((rng.uniform(-6.0, 6.0, (200, 2)), xy[:50], [[100.0, -100.0]]))
+    d, idx = Grid.build(xy).query(points, k, radius_m)
+    d_ref, idx_ref = _brute_force(xy, points, k, radius_m)
+    np.testing.assert_array_equal(idx, idx_ref)
+    np.testing.assert_allclose(d, d_ref, rtol=0, atol=1e-12)
+    # the distances are those of scipy's k-d tree, bit for bit
+    d_kd, _ = cKDTree(xy).query(points, k=k, distance_upper_bound=radius_m)
+    np.testing.assert_array_equal(d, d_kd.reshape(d.shape))
+
+
+def test_grid_of_a_wide_spread_gets_coarser_cells() -> None:
+    """Two points 10 km apart: the cell grows instead of allocating 4e8 cells."""
+    xy = np.array([[0.0, 0.0], [1e4, 1e4], [1e4 + 0.1, 1e4]])
+    grid = Grid.build(xy)
+    assert grid.cols * grid.rows <= 1 << 20
+    d, idx = grid.query(np.array([[1e4, 1e4 + 0.05]]), 2, 0.5)
+    np.testing.assert_array_equal(idx, [[1, 2]])
+    np.testing.assert_allclose(d, [[0.05, np.hypot(0.1, 0.05)]])
