@@ -23,11 +23,13 @@ import numpy as np
 
 from slam.config import load_config
 from slam.eval.trajectory import AteResult, DeltaUnit, RpeResult, ate, rpe
-from slam.geometry import Array, rotation_angle_rad, se3_between, se3_exp
+from slam.geometry import Array, rotation_angle_rad, se3_between, se3_exp, se3_log
 from slam.io.pointcloud import read_pcd
 from slam.lidar.odometry import LidarOdometry
 from slam.lidar.registration import CloudRegistration, RegistrationMethod
+from slam.lidar.session import Session3D, odometry_covariance_3d
 from slam.offline import run_clouds
+from slam.pose_graph import EdgeKind
 from slam.scan import PointCloud
 from slam.sim.sequence import simulate_loop
 
@@ -114,7 +116,9 @@ class LoopRun:
     accepted: int
     false: int
     fps: float
+    cpu_fps: float
     points_per_scan: float
+    nees: dict[str, tuple[float, float]]  # factor kind -> (mean, median) NEES vs the truth
 
 
 def part_b(
@@ -130,7 +134,9 @@ def part_b(
 
     ATE after Umeyama alignment and RPE over 10 m of path (evo definitions, slam.eval.
     trajectory); a loop is false when its relative pose is off the ground truth by more
-    than FALSE_LOOP_M or FALSE_LOOP_DEG; fps = clouds / wall time of add_scan + optimize.
+    than FALSE_LOOP_M or FALSE_LOOP_DEG; fps = clouds / wall time of add_scan + optimize,
+    cpu fps = clouds / this process's CPU time for the same (what an otherwise idle machine
+    would give with kiss-icp's one thread: the shared 2-core VM's wall fps swings with load).
     distortion: sweeps measured while moving (the realistic case, default); deskew: the
     odometry motion-compensates them with the per-point timestamps (default). laps: how
     far the drive goes (frames spread over it).
@@ -149,7 +155,9 @@ def part_b(
         config = load_config(
             {"lidar": {"loop_closure": {"enabled": loops}, "odometry": {"deskew": deskew}}}
         )
+        cpu0 = time.process_time()
         session, summary = run_clouds(seq.clouds, config)
+        cpu_s = time.process_time() - cpu0
         stamps, T = session.trajectory(0)
         false = 0
         for c in session.loop_closures:
@@ -160,6 +168,10 @@ def part_b(
                 c.result.T_target_source,
             )
             false += int(t_err > FALSE_LOOP_M or r_err > FALSE_LOOP_DEG)
+        truth = {
+            n: seq.T_world_sensor[stamp_index[session.keyframe_stamp(n)]]
+            for n in session.keyframe_nodes()
+        }
         runs.append(
             LoopRun(
                 name,
@@ -176,10 +188,32 @@ def part_b(
                 session.stats.loops_accepted,
                 false,
                 summary.fps,
+                len(seq.clouds) / cpu_s,
                 float(np.mean([len(c) for c in seq.clouds])),
+                factor_nees(session, truth),
             )
         )
     return runs
+
+
+def factor_nees(session: Session3D, truth: dict[int, Array]) -> dict[str, tuple[float, float]]:
+    """(mean, median) over the factors of each kind of NEES = xi^T P^-1 xi, xi = Log(T_i_j^-1
+    T_i_j_true) (6 dof: expected mean 6, median 5.35). 'hessian' is the keyframe
+    between-factors' eq. (10) covariance alone (their covariance less the between_floor),
+    'between' with the floor the graph gets, 'loop' the loop factors (with their floor)."""
+    floor = session.lidar.between_floor
+    out: dict[str, list[float]] = {"hessian": [], "between": [], "loop": []}
+    for e in session.graph.edges:
+        if e.kind not in (EdgeKind.scan_match, EdgeKind.loop):
+            continue
+        xi = se3_log(se3_between(e.measurement, se3_between(truth[e.i], truth[e.j])))
+        if e.kind is EdgeKind.loop:
+            out["loop"].append(float(xi @ np.linalg.solve(e.covariance, xi)))
+            continue
+        out["between"].append(float(xi @ np.linalg.solve(e.covariance, xi)))
+        H_cov = e.covariance - odometry_covariance_3d(e.measurement, floor)
+        out["hessian"].append(float(xi @ np.linalg.solve(H_cov, xi)))
+    return {k: (float(np.mean(v)), float(np.median(v))) for k, v in out.items() if v}
 
 
 def print_part_b(runs: list[LoopRun], args: argparse.Namespace) -> None:
@@ -190,13 +224,16 @@ def print_part_b(runs: list[LoopRun], args: argparse.Namespace) -> None:
         f"deskew {'on' if args.deskew else 'off'}"
     )
     head = f"{'run':26s} {'ATE rmse [m]':>12s} {'RPE/10m [m]':>11s} {'RPE [deg]':>9s} "
-    print(head + f"{'proposed':>8s} {'accepted':>8s} {'false':>5s} {'fps':>6s}")
+    print(head + f"{'proposed':>8s} {'accepted':>8s} {'false':>5s} {'fps':>6s} {'cpu fps':>7s}")
     for r in runs:
         print(
             f"{r.name:26s} {r.ate.translation.rmse:12.3f} {r.rpe.translation.rmse:11.3f} "
             f"{np.rad2deg(r.rpe.rotation.rmse):9.3f} {r.proposed:8d} {r.accepted:8d} "
-            f"{r.false:5d} {r.fps:6.1f}"
+            f"{r.false:5d} {r.fps:6.1f} {r.cpu_fps:7.1f}"
         )
+    for r in runs:
+        nees = ", ".join(f"{k} {m:.1f} / {md:.1f}" for k, (m, md) in r.nees.items())
+        print(f"NEES mean / median (6 dof: 6 / 5.35), {r.name}: {nees}")
     base, loops = runs[0].ate.translation.rmse, runs[-1].ate.translation.rmse
     print(f"ATE ratio without / with loops: {base / loops:.2f} (target >= 3)")
 

@@ -1,12 +1,15 @@
 """KISS-ICP odometry on a simulated 32-beam city-block drive (slam.sim)."""
 
+from collections.abc import Callable
+
 import numpy as np
+import open3d as o3d
 import pytest
 from scipy.spatial import cKDTree
 
 from slam.errors import ConfigError, MatchError, ScanError
-from slam.geometry import rotation_angle_rad, se3_between, se3_log, transform_points3
-from slam.lidar.odometry import LidarOdometry, keyframe_relative_motion
+from slam.geometry import rotation_angle_rad, se3_between, se3_exp, se3_log, transform_points3
+from slam.lidar.odometry import LidarOdometry, _deskew_gap_m, keyframe_relative_motion
 from slam.lidar.registration import CloudRegistration, RegistrationMethod
 from slam.scan import PointCloud
 from slam.sim import simulate_loop
@@ -122,7 +125,9 @@ def test_deskewed_pose_and_points_are_reexpressed_consistently():
     assert 0.2 < np.linalg.norm(half_sweep[:3, 3]) < 0.45  # 0.62 m per sweep / 2
 
 
-def _sweep_offsets_m(deskew: bool) -> list[float]:
+def _sweep_offsets_m(
+    deskew: bool, points: Callable[[LidarOdometry], np.ndarray] | None = None
+) -> list[float]:
     """How far each keyframe's points (sensor frame at reference_tau) sit from where the
     sensor at the true mid-sweep pose sees the scene: |t| of the rigid registration of
     the keyframe cloud onto the undistorted twin sweep, both mapped by the true pose."""
@@ -140,7 +145,8 @@ def _sweep_offsets_m(deskew: bool) -> list[float]:
             continue
         G = moving.T_world_sensor[k]
         truth = reg.prepare(transform_points3(G, still.clouds[k].points))
-        sweep = reg.prepare(transform_points3(G, odom.keyframe().dense_points))
+        cloud_k = odom.keyframe().dense_points if points is None else points(odom)
+        sweep = reg.prepare(transform_points3(G, cloud_k))
         T = reg.register(truth, sweep, None, RegistrationMethod.POINT_TO_PLANE).T_target_source
         offsets.append(float(np.linalg.norm(T[:3, 3])))
     return offsets
@@ -154,3 +160,61 @@ def test_deskew_beats_no_deskew_on_a_distorted_drive():
     on, off = _sweep_offsets_m(True), _sweep_offsets_m(False)
     assert max(on) < 0.05 and min(off) > 0.1, (on, off)
     assert all(a < b for a, b in zip(on, off, strict=True)), (on, off)
+
+
+def test_deskewed_last_points_sit_on_the_mid_sweep_frame():
+    """last_points (the full deskewed sweep a keyframe keeps for its map and descriptor)
+    land within 5 cm of the undistorted twin sweep, as the half-voxel points do."""
+    on = _sweep_offsets_m(True, lambda odom: odom.last_points)
+    assert max(on) < 0.05, on
+
+
+def test_deskew_gap_is_kiss_icps_model_error():
+    """|dv| + 2 r sin(|dw| / 2) of delta_a^-1 delta_b: 0 for equal motions, the pure
+    translation or the chord at range r for a pure rotation."""
+    a = se3_exp([0.0, 0.0, 0.05, 0.6, 0.0, 0.0])
+    assert _deskew_gap_m(a, a, 100.0) == pytest.approx(0.0, abs=1e-12)
+    b = a @ se3_exp([0.0, 0.0, 0.0, 0.0, 0.3, 0.0])
+    assert _deskew_gap_m(a, b, 100.0) == pytest.approx(0.3)
+    c = a @ se3_exp([0.0, 0.0, np.deg2rad(1.0), 0.0, 0.0, 0.0])
+    assert _deskew_gap_m(a, c, 50.0) == pytest.approx(100.0 * np.sin(np.deg2rad(0.5)))
+
+
+def test_redeskew_fixes_the_sweeps_where_the_turn_starts():
+    """Entering the first corner the yaw rate jumps from 0 to 44 deg/s: the previous
+    sweep's velocity misdeskews the sweep, kiss-icp's registration of it errs by
+    decimetres. Deskewed again with its own registered motion, the worst step error
+    over the corner's entry must at least halve, and the straight before it stay as good."""
+    frames = 42  # the first corner starts at s = 22 m, 0.62 m per sweep: sweep ~35
+    kw = {"beams": 16, "frames": frames, "columns": 512, "moving_objects": 0}
+    seq = simulate_loop(motion_distortion=True, laps=1.05 * frames / 300, **kw)
+    G = seq.T_world_sensor
+
+    def step_errors_m(iterations: int) -> np.ndarray:
+        odom = LidarOdometry(voxel_size_m=1.0, redeskew_iterations=iterations)
+        T = [odom.register(c).T_world_sensor for c in seq.clouds]
+        return np.array(
+            [
+                np.linalg.norm(
+                    se3_between(se3_between(G[k - 1], G[k]), se3_between(T[k - 1], T[k]))[:3, 3]
+                )
+                for k in range(1, frames)
+            ]
+        )
+
+    plain, again = step_errors_m(0), step_errors_m(2)
+    corner = slice(30, frames - 1)
+    assert again[corner].max() < 0.5 * plain[corner].max(), (plain[corner], again[corner])
+    assert again[5:25].max() < 0.1, again[5:25]  # 16 beams: plain has 3-7 cm there
+
+
+def test_keyframe_normals_match_open3d(run):
+    """normals_at (PCA of <= 20 neighbours within the radius, on demand) gives Open3D's
+    hybrid-search normals, up to sign, and caches them."""
+    kf = run.keyframe()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(kf.dense_points))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(kf.normal_radius_m, 20))
+    idx = np.arange(0, len(kf.dense_points), 7)
+    cos = np.abs(np.sum(kf.normals_at(idx) * np.asarray(pcd.normals)[idx], axis=1))
+    assert np.percentile(cos, 1) > 0.999, np.percentile(cos, 1)
+    np.testing.assert_array_equal(kf.normals_at(idx[:5]), kf.normals_at(idx)[:5])

@@ -94,3 +94,24 @@ def test_bad_input_raises(registration, prepared):
         registration.prepare(np.zeros((3, 3)))
     with pytest.raises(ConfigError):
         CloudRegistration(min_fitness=2.0)
+    with pytest.raises(ConfigError, match="normal_radius_m"):
+        CloudRegistration(normal_radius_m=0.0)
+
+
+def test_normal_radius_sets_the_neighbourhood():
+    """Flat ground seen as LiDAR rings 2 m apart: a 1 m neighbourhood (2 voxels) holds
+    one ring, a line, and its PCA normal is any direction across it; a 3 m one spans
+    rings and finds the ground's normal, z."""
+    rng = np.random.default_rng(3)
+    rings = []
+    for r in np.arange(5.0, 30.0, 2.0):
+        a = np.arange(0.0, 2.0 * np.pi, 0.05 / r)
+        rings.append(np.column_stack((r * np.cos(a), r * np.sin(a), rng.normal(0, 0.02, a.size))))
+    pts = np.vstack(rings)
+
+    def tilt_deg(radius_m: float) -> np.ndarray:
+        n = CloudRegistration(voxel_size_m=0.5, normal_radius_m=radius_m).prepare(pts).normals
+        return np.rad2deg(np.arccos(np.abs(n[:, 2])))
+
+    assert np.median(tilt_deg(1.0)) > 20.0
+    assert np.percentile(tilt_deg(3.0), 90) < 1.0

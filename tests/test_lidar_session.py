@@ -7,7 +7,7 @@ import pytest
 
 from slam.config import SlamConfig, load_config
 from slam.errors import MatchError
-from slam.geometry import rotation_angle_rad, se3_between, transform_points3
+from slam.geometry import rotation_angle_rad, se3_between, se3_log, transform_points3
 from slam.lidar.session import Session3D, UnknownTrajectoryError3D, odometry_covariance_3d
 from slam.pose_graph import EdgeKind
 from slam.sim.city import BlockLoop
@@ -111,3 +111,32 @@ def test_bad_input_raises(short_loop: SimSequence) -> None:
     tid = session.start_trajectory()
     with pytest.raises(MatchError, match=r"odom: expected a \(4, 4\)"):
         session.add_scan(tid, short_loop.clouds[0], np.eye(3))
+
+
+def test_clouds_between_keyframes_share_the_graphs_correction(closed: Session3D) -> None:
+    """trajectory(): a cloud at fraction alpha of a keyframe interval a -> b carries alpha
+    of the correction D = O_a_b^-1 T_a^-1 T_b the graph makes to the odometry, so the
+    jump left at b (the cloud moved on by the odometry to b, against T_b), which is all of
+    D with plain offsets, shrinks to ~(1 - alpha) |Log D|."""
+    traj = closed._trajectories[0]
+    stamps, T = closed.trajectory(0)
+    poses = closed.graph.poses()
+    kfs = closed._keyframes
+    ratios = []
+    for k, (n, off) in enumerate(zip(traj.nodes, traj.offsets, strict=True)):
+        b = traj.keyframes.index(n) + 1
+        if np.array_equal(off, np.eye(4)) or b == len(traj.keyframes):
+            np.testing.assert_allclose(T[k], poses[n] @ off, atol=1e-9)
+            continue
+        a_kf, b_kf = kfs[n], kfs[traj.keyframes[b]]
+        alpha = (stamps[k] - a_kf.stamp) / (b_kf.stamp - a_kf.stamp)
+        O_a_b = se3_between(a_kf.odometry.T_world_sensor, b_kf.odometry.T_world_sensor)
+        D = np.linalg.norm(
+            se3_log(np.linalg.inv(O_a_b) @ se3_between(poses[n], poses[b_kf.node_id]))
+        )
+        O_cloud_b = np.linalg.inv(off) @ O_a_b  # the odometry from this cloud to b
+        jump = np.linalg.norm(se3_log(np.linalg.inv(T[k] @ O_cloud_b) @ poses[b_kf.node_id]))
+        ratios.append(jump / ((1 - alpha) * D))
+    # not exactly (1 - alpha): the correction is applied at the cloud, not at b
+    assert len(ratios) > 10
+    assert 0.9 < np.median(ratios) < 1.1, ratios

@@ -26,6 +26,7 @@ variance ~ s^2 / (eig_floor * lambda_max), i.e. huge.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -88,17 +89,23 @@ def nearest_correspondences(
     T_target_source: Array,
     max_distance_m: float,
     target_tree: cKDTree | None = None,
-    target_normals: FloatArray | None = None,
+    target_normals: FloatArray | Callable[[NDArray[np.intp]], FloatArray] | None = None,
 ) -> Correspondences:
     """Pair each source point (N, 3, source frame) with its nearest target point within
-    max_distance_m [m] after mapping it by T_target_source; normals follow the targets."""
+    max_distance_m [m] after mapping it by T_target_source; normals follow the targets
+    (target_normals: (M, 3), or a function of the paired target indices)."""
     if target_points.shape[0] == 0:
         return Correspondences(np.zeros((0, 3)), np.zeros((0, 3)))
     tree = target_tree if target_tree is not None else cKDTree(target_points)
     moved = transform_points3(T_target_source, source_points)
     d, idx = tree.query(moved, k=1, distance_upper_bound=max_distance_m)
     ok = np.isfinite(d)
-    normals = None if target_normals is None else target_normals[idx[ok]]
+    if target_normals is None:
+        normals = None
+    elif callable(target_normals):
+        normals = target_normals(idx[ok])
+    else:
+        normals = target_normals[idx[ok]]
     return Correspondences(source_points[ok], target_points[idx[ok]], normals)
 
 

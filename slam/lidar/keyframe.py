@@ -13,10 +13,12 @@ slam.sim (32 beams, keyframes 5 sweeps = 3 m apart, 1 m voxel): the refined T_a_
 error (accumulated scan-to-map drift) no pairwise Hessian describes. Point-to-plane: with
 voxelized clouds, point-to-point residuals are dominated by sampling offsets along the
 surface, which inflate s^2 without informing the pose. The Hessian stays overconfident
-(NEES median ~26 for 6 dof; re-association with the noise is not in eq. 10, see
-tests/test_lidar_covariance.py), so the graph should inflate or floor it. Cost: one k-d
-tree and one normal estimate per keyframe (kept on the keyframe, on its half-voxel cloud:
-~4x fewer points than the raw sweep), <= 10 NN queries per pair.
+(bench/lidar3d.py part b: NEES mean 39, median 20 for 6 dof, i.e. 6 / 5.35 expected;
+neighbouring voxelized points are not independent and re-association with the noise is not
+in eq. 10, see tests/test_lidar_covariance.py), so the session adds a floor
+(LidarConfig.between_floor; with it NEES mean 2.6, median 1.5). Cost: one k-d
+tree per keyframe (on its half-voxel cloud: ~4x fewer points than the raw sweep), normals
+of the dense points that get paired only, <= 10 NN queries per pair.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-import open3d as o3d
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
@@ -53,7 +54,7 @@ FloatArray = NDArray[np.float64]
 class Keyframe:
     """A snapshot for between-factors: pose, registration points (source, 1.5 voxel) and
     the dense deskewed cloud (dense: the half-voxel cloud kiss-icp puts in its map), both
-    (N, 3) in the sensor frame [m]; tree/normals are computed once, on first use."""
+    (N, 3) in the sensor frame [m]; tree and normals are computed on first use."""
 
     index: int
     stamp: float
@@ -67,11 +68,33 @@ class Keyframe:
         return cKDTree(self.dense_points)
 
     @cached_property
-    def normals(self) -> FloatArray:
-        """(N, 3) unit normals of dense_points (Open3D hybrid radius / 20-NN PCA)."""
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.dense_points))
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(self.normal_radius_m, 20))
-        return np.asarray(pcd.normals, dtype=np.float64)
+    def _normals(self) -> FloatArray:
+        return np.full(self.dense_points.shape, np.nan)
+
+    def normals_at(self, idx: NDArray[np.intp]) -> FloatArray:
+        """(M, 3) unit normals of dense_points[idx], each computed on first use: PCA of
+        the point's <= 20 nearest neighbours within normal_radius_m (Open3D's hybrid
+        search). A registration pairs only ~1 in 8 dense points (its source is the
+        1.5-voxel cloud), so normals of the whole cloud would be mostly wasted."""
+        cache = self._normals
+        new = np.unique(idx[np.isnan(cache[idx, 0])])
+        if new.size:
+            cache[new] = _pca_normals(self.dense_points, self.tree, new, self.normal_radius_m)
+        return cache[idx]
+
+
+def _pca_normals(
+    points: FloatArray, tree: cKDTree, idx: NDArray[np.intp], radius_m: float, k: int = 20
+) -> FloatArray:
+    """(M, 3) eigenvectors of the smallest eigenvalue of the covariance of each
+    points[idx]'s k nearest neighbours within radius_m (the point itself included)."""
+    d, nb = tree.query(points[idx], k=k, distance_upper_bound=radius_m)
+    w = np.isfinite(d)[:, :, None]
+    P = points[np.where(w[:, :, 0], nb, idx[:, None])]  # (M, k, 3), misses -> the point
+    mean = np.sum(P * w, axis=1) / np.sum(w, axis=1)
+    Q = (P - mean[:, None, :]) * w
+    _, V = np.linalg.eigh(np.einsum("mki,mkj->mij", Q, Q))
+    return V[:, :, 0]
 
 
 @dataclass(frozen=True)
@@ -107,7 +130,7 @@ def keyframe_relative_motion(
     the Hessian there. iterations = 0 keeps the odometry's T_a_b too.
     """
     T_odom = se3_between(kf_a.T_world_sensor, kf_b.T_world_sensor)
-    normals = kf_a.normals if metric is CostMetric.POINT_TO_PLANE else None
+    normals = kf_a.normals_at if metric is CostMetric.POINT_TO_PLANE else None
 
     def pairs(T: Array) -> Correspondences:
         return nearest_correspondences(

@@ -9,11 +9,16 @@ that pipeline with plain-number settings and keeps what the backend needs:
 - ``register(cloud)`` -> ``OdometryFrame``. kiss-icp 1.x deskews every point to the *end*
   of its sweep: timestamps are min-max normalised to t in [0, 1] and
   p' = Exp((t - 1) xi) p (checked against its Preprocessor), so its poses are end-of-sweep
-  poses. The step is kiss-icp's register_frame with two changes: xi may be the mean log of
+  poses. The step is kiss-icp's register_frame with three changes: xi may be the mean log of
   the last ``deskew_window`` scan-to-scan deltas (default 1, kiss-icp's own: on the
   simulated block loop a window of 3 lowers the noise on straights but lags at the corners
   and loses overall), and once the second scan gives a first velocity, the first two
-  scans (kiss-icp sees them with none) are deskewed again and the map rebuilt. With deskew
+  scans (kiss-icp sees them with none) are deskewed again and the map rebuilt; and where
+  the sweep's registered motion (last end pose -> new end pose, the very motion of the
+  sweep) would deskew a point at max_range_m more than redeskew_tolerance_m differently
+  from the velocity used, the sweep is deskewed again with it and re-registered, up to
+  redeskew_iterations times (where a turn starts or ends, the previous sweep's velocity
+  misdeskews by decimetres). With deskew
   on, pose and points are re-expressed at reference_tau (default 0.5, slam.sim's
   REFERENCE_TAU) with the *same* xi the points were deskewed with: T_ref = T_end Exp((tau - 1) xi),
   p_ref = Exp((1 - tau) xi) p_end;
@@ -41,6 +46,7 @@ from scipy.spatial import cKDTree
 from slam.errors import ConfigError, MatchError, ScanError
 from slam.geometry import (
     Array,
+    rotation_angle_rad,
     se3_exp,
     se3_log,
     transform_points3,
@@ -85,10 +91,15 @@ class LidarOdometry:
     0.25-0.5 indoor); max_range_m / min_range_m: range crop [m]; deskew: motion-compensate
     with the per-point timestamps when a cloud has them; max_points_per_voxel: map density;
     initial_threshold_m / min_motion_m: adaptive threshold; fixed_threshold_m: a constant
-    sigma instead; max_iterations / convergence: ICP stopping; max_threads: 0 = all cores;
+    sigma instead; max_iterations / convergence: ICP stopping; max_threads: 0 = all cores,
+    1 (default) = bitwise reproducible; kiss-icp sets TBB's parallelism once per process,
+    from the first odometry made (a static tbb::global_control), so mixing values in one
+    process gives every later one the first's;
     covariance_metric / s2_min_m2: see relative_motion and slam.lidar.covariance;
     reference_tau: sweep instant in [0, 1] the reported poses refer to when deskewing;
-    deskew_window: scan-to-scan deltas averaged into the deskew velocity (1 = kiss-icp).
+    deskew_window: scan-to-scan deltas averaged into the deskew velocity (1 = kiss-icp);
+    redeskew_iterations / redeskew_tolerance_m: deskew again with the sweep's registered
+    motion (module docstring; 0 = kiss-icp).
     """
 
     def __init__(
@@ -103,11 +114,13 @@ class LidarOdometry:
         fixed_threshold_m: float | None = None,
         max_iterations: int = 500,
         convergence: float = 1e-4,
-        max_threads: int = 0,
+        max_threads: int = 1,
         covariance_metric: CostMetric = CostMetric.POINT_TO_PLANE,
         s2_min_m2: float = 0.0,
         reference_tau: float = 0.5,
         deskew_window: int = 1,
+        redeskew_iterations: int = 0,
+        redeskew_tolerance_m: float = 0.1,
     ) -> None:
         if not voxel_size_m > 0:
             raise ConfigError(f"voxel_size_m must be > 0, got {voxel_size_m}")
@@ -125,6 +138,8 @@ class LidarOdometry:
             raise ConfigError(f"reference_tau must be within [0, 1], got {reference_tau}")
         if deskew_window < 1:
             raise ConfigError(f"deskew_window must be >= 1, got {deskew_window}")
+        if redeskew_iterations < 0 or not redeskew_tolerance_m > 0:
+            raise ConfigError("redeskew_iterations must be >= 0, redeskew_tolerance_m > 0")
         if s2_min_m2 < 0:
             raise ConfigError(f"s2_min_m2 must be >= 0, got {s2_min_m2}")
         config = KISSConfig()
@@ -146,6 +161,8 @@ class LidarOdometry:
         self.deskew = deskew
         self.reference_tau = reference_tau
         self.deskew_window = deskew_window
+        self.redeskew_iterations = redeskew_iterations
+        self.redeskew_tolerance_m = redeskew_tolerance_m
         self._recent_xi: list[Array] = []  # logs of the last scan-to-scan deltas
         self._T_end_ref = np.eye(4)  # end-of-sweep frame -> reference_tau frame, last scan
         self._first_cloud: PointCloud | None = None  # kept until the second scan deskews it
@@ -154,6 +171,7 @@ class LidarOdometry:
         self._last_source = np.zeros((0, 3))
         self._last_dense = np.zeros((0, 3))
         self._last_gate_m = 0.0
+        self._last_points: tuple[FloatArray, Array] = (np.zeros((0, 3)), np.eye(4))
 
     @property
     def frames(self) -> list[OdometryFrame]:
@@ -172,7 +190,7 @@ class LidarOdometry:
         sigma_m = float(self._kiss.adaptive_threshold.get_threshold())
         timestamps = _stamps(cloud)
         deskewed = self.deskew and timestamps.size > 0
-        dense, source, delta_used = self._register_frame(cloud.points, timestamps)
+        points, dense, source, delta_used = self._register_frame(cloud.points, timestamps)
         first = self._first_cloud
         if (
             deskewed
@@ -180,7 +198,7 @@ class LidarOdometry:
             and first is not None
             and first.timestamps is not None
         ):
-            dense, source, delta_used = self._bootstrap_deskew(first, cloud)
+            points, dense, source, delta_used = self._bootstrap_deskew(first, cloud)
         self._first_cloud = cloud if not self._frames else None
         # T_end_ref = Exp((tau - 1) xi), xi = log of the delta the points were deskewed
         # with (not the new one), so that pose and points stay on the same motion model
@@ -196,6 +214,7 @@ class LidarOdometry:
             )
         self._last_source = source
         self._last_dense = dense
+        self._last_points = (points, T_ref_end)
         self._last_gate_m = 3.0 * sigma_m
         frame = OdometryFrame(
             index=len(self._frames),
@@ -209,37 +228,50 @@ class LidarOdometry:
 
     def _register_frame(
         self, points: FloatArray, timestamps: FloatArray
-    ) -> tuple[FloatArray, FloatArray, Array]:
+    ) -> tuple[FloatArray, FloatArray, FloatArray, Array]:
         """kiss-icp's register_frame, except for the motion it deskews with.
 
         kiss-icp deskews with the last scan-to-scan delta alone, whose registration noise
         (a few cm per sweep) then warps the sweep: p' = Exp((t - 1) xi) p moves the points
         at t = 0 by the whole error of xi. Here xi is the mean of the last deskew_window
         deltas' logs (constant velocity over that window; 1 = kiss-icp); the ICP prior
-        stays kiss-icp's T_last * delta_last. Returns the half-voxel deskewed points (what
-        the map receives) and the registration points, end-of-sweep sensor frame, and the
-        delta used for deskewing.
+        stays kiss-icp's T_last * delta_last. Returns the deskewed sweep, its half-voxel
+        points (what the map receives) and the registration points, end-of-sweep sensor
+        frame, and the delta used for deskewing.
         """
         kiss = self._kiss
         xis = self._recent_xi[-self.deskew_window :]
         delta = se3_exp(np.mean(xis, axis=0)) if xis else np.eye(4)
-        frame = np.asarray(kiss.preprocessor.preprocess(points, timestamps, delta))
-        source, downsampled = kiss.voxelize(frame)
         sigma = kiss.adaptive_threshold.get_threshold()
         T_prior = kiss.last_pose @ kiss.last_delta
-        T_new = kiss.registration.align_points_to_map(
-            points=source,
-            voxel_map=kiss.local_map,
-            initial_guess=T_prior,
-            max_correspondance_distance=3.0 * sigma,
-            kernel=sigma,
-        )
+        T_new = T_prior
+        # not before the third sweep: the second is deskewed by _bootstrap_deskew
+        deskewing = self.deskew and timestamps.size > 0 and len(self._frames) >= 2
+        redeskew = self.redeskew_iterations if deskewing else 0
+        for attempt in range(redeskew + 1):
+            frame = np.asarray(kiss.preprocessor.preprocess(points, timestamps, delta))
+            source, downsampled = kiss.voxelize(frame)
+            T_new = kiss.registration.align_points_to_map(
+                points=source,
+                voxel_map=kiss.local_map,
+                initial_guess=T_new,
+                max_correspondance_distance=3.0 * sigma,
+                kernel=sigma,
+            )
+            # the sweep ran from the last end-of-sweep pose to T_new: its own motion
+            delta_sweep = np.linalg.inv(kiss.last_pose) @ T_new
+            if attempt == redeskew or (
+                _deskew_gap_m(delta, delta_sweep, self.max_range_m) <= self.redeskew_tolerance_m
+            ):
+                break
+            delta = delta_sweep
         kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(T_prior) @ T_new)
         kiss.local_map.update(downsampled, T_new)
         kiss.last_delta = np.linalg.inv(kiss.last_pose) @ T_new
         kiss.last_pose = T_new
         self._recent_xi = [*self._recent_xi, se3_log(kiss.last_delta)][-self.deskew_window :]
         return (
+            frame,
             np.asarray(downsampled, dtype=np.float64),
             np.asarray(source, dtype=np.float64),
             delta,
@@ -247,7 +279,7 @@ class LidarOdometry:
 
     def _bootstrap_deskew(
         self, first: PointCloud, second: PointCloud
-    ) -> tuple[FloatArray, FloatArray, Array]:
+    ) -> tuple[FloatArray, FloatArray, FloatArray, Array]:
         """Deskew the first two sweeps once a velocity is known, and rebuild the map.
 
         kiss-icp deskews a sweep with the previous delta, identity for the first two, so
@@ -255,8 +287,8 @@ class LidarOdometry:
         driving and bias every later, deskewed, registration. Undeskewed, both poses are
         sweep-centre poses (T_0 = I, T_1); with delta = T_0^-1 T_1 the end-of-sweep poses
         are T_k Exp(xi / 2), xi = log(delta) (constant velocity), and delta between them
-        is unchanged. Returns the second sweep's (dense, source) points at its end pose and
-        the delta they were deskewed with.
+        is unchanged. Returns the second sweep's (deskewed, dense, source) points at its end
+        pose and the delta they were deskewed with.
         """
         kiss = self._kiss
         delta = np.array(kiss.last_delta, dtype=np.float64)
@@ -269,7 +301,14 @@ class LidarOdometry:
             kiss.local_map.update(dense, T_mid @ T_mid_end)
         kiss.last_pose = T_1 @ T_mid_end
         self._recent_xi = [se3_log(delta)]  # the first scan's "delta" was no motion
-        return dense, source, delta
+        return np.asarray(frame, dtype=np.float64), dense, source, delta
+
+    @property
+    def last_points(self) -> FloatArray:
+        """(N, 3) the last scan, range-cropped and deskewed (when deskewing), in its sensor
+        frame at reference_tau [m]: what a keyframe's map cloud and descriptor want."""
+        points, T_ref_end = self._last_points
+        return transform_points3(T_ref_end, points)
 
     def local_map_points(self) -> FloatArray:
         """(M, 3) points of the voxel-hash local map, world frame [m]."""
@@ -325,6 +364,16 @@ class LidarOdometry:
         return keyframe_relative_motion(
             kf_a, kf_b, self.voxel_size_m, self.covariance_metric, self.s2_min_m2
         )
+
+
+def _deskew_gap_m(delta_a: Array, delta_b: Array, range_m: float) -> float:
+    """How far apart deskewing a sweep with delta_a or delta_b puts a point at range_m
+    at the sweep's start: |dv| + 2 range_m sin(|dw| / 2), d = Log(delta_a^-1 delta_b)
+    (kiss-icp's model error, with which its adaptive threshold is built)."""
+    D = np.linalg.inv(delta_a) @ delta_b
+    return float(
+        np.linalg.norm(D[:3, 3]) + 2.0 * range_m * np.sin(rotation_angle_rad(D[:3, :3]) / 2)
+    )
 
 
 def _stamps(cloud: PointCloud) -> FloatArray:

@@ -129,7 +129,11 @@ class CloudRegistration:
     max_iterations: ICP iterations; method: point_to_plane or gicp for the local step;
     min_fitness / max_rmse_m / min_overlap: acceptance thresholds; ransac_iterations /
     ransac_confidence: FPFH + RANSAC global step (gate 1.5 voxels); s2_min_m2: floor of
-    the residual variance (slam.lidar.covariance.residual_variance).
+    the residual variance (slam.lidar.covariance.residual_variance); normal_radius_m:
+    the normals' (and GICP covariances') neighbourhood [m], default 2 voxels. A 32-beam
+    sweep's rings lie metres apart on the ground, so a 1 m neighbourhood there holds one
+    ring, a line, whose PCA normal is any direction across it: on the simulated loop, 1 m
+    (2 x 0.5 m voxels) leaves loop registrations up to 1.3 deg off in roll, 2 m 0.1-0.4.
     """
 
     def __init__(
@@ -144,6 +148,7 @@ class CloudRegistration:
         ransac_iterations: int = 100_000,
         ransac_confidence: float = 0.999,
         s2_min_m2: float = 0.0,
+        normal_radius_m: float | None = None,
     ) -> None:
         if not (voxel_size_m > 0 and max_correspondence_m > 0 and max_rmse_m > 0):
             raise ConfigError("voxel_size_m, max_correspondence_m, max_rmse_m must be > 0")
@@ -153,6 +158,9 @@ class CloudRegistration:
             raise ConfigError("min_fitness, min_overlap in [0, 1]; ransac_confidence in (0, 1)")
         if s2_min_m2 < 0:
             raise ConfigError(f"s2_min_m2 must be >= 0, got {s2_min_m2}")
+        if normal_radius_m is not None and not normal_radius_m > 0:
+            raise ConfigError(f"normal_radius_m must be > 0, got {normal_radius_m}")
+        self.normal_radius_m = normal_radius_m
         self.voxel_size_m = voxel_size_m
         self.max_correspondence_m = max_correspondence_m
         self.max_iterations = max_iterations
@@ -166,7 +174,7 @@ class CloudRegistration:
 
     def prepare(self, points: ArrayLike) -> PreparedCloud:
         """Downsample + normals + covariances once; reuse the result for every candidate."""
-        return prepare_cloud(points, self.voxel_size_m)
+        return prepare_cloud(points, self.voxel_size_m, self.normal_radius_m)
 
     def register(
         self,

@@ -12,6 +12,7 @@ pose that follows the optimised graph.
 
 from __future__ import annotations
 
+import itertools
 import logging
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -21,7 +22,7 @@ from numpy.typing import ArrayLike
 
 from slam.config import LidarConfig, LidarOdometryNoiseConfig, SlamConfig
 from slam.errors import MatchError, SlamError
-from slam.geometry import Array, rotation_angle_rad, se3_between
+from slam.geometry import Array, rotation_angle_rad, se3_between, se3_exp, se3_log
 from slam.lidar.loops import LidarLoopSearch, LoopCheck3D, LoopReport3D, NoLoopClosure3D
 from slam.lidar.odometry import Keyframe, LidarOdometry
 from slam.lidar.place import PlaceRecognizer, ScanContext
@@ -158,6 +159,7 @@ def make_registration(config: LidarConfig) -> CloudRegistration:
     return CloudRegistration(
         voxel_size_m=r.voxel_size_m,
         max_correspondence_m=r.max_correspondence_m,
+        normal_radius_m=r.normal_radius_m,
         max_iterations=r.max_iterations,
         method=RegistrationMethod(r.method),
         min_fitness=r.min_fitness,
@@ -198,6 +200,10 @@ class Session3D:
             max_points_per_voxel=o.max_points_per_voxel,
             initial_threshold_m=o.initial_threshold_m,
             min_motion_m=o.min_motion_m,
+            max_iterations=o.max_iterations,
+            convergence=o.convergence,
+            redeskew_iterations=o.redeskew_iterations,
+            redeskew_tolerance_m=o.redeskew_tolerance_m,
             max_threads=o.max_threads,
         )
         tid = len(self._trajectories)
@@ -305,8 +311,10 @@ class Session3D:
                     odometry_covariance_3d(T_odo, self.lidar.odometry_noise),
                 )
         self.graph.update()
+        # the deskewed sweep: raw points are smeared by the motion during the sweep
+        points = traj.odometry.last_points
         places = getattr(self.loop_closer, "places", None)
-        context = None if places is None else places.describe(cloud.points)
+        context = None if places is None else places.describe(points)
         self._keyframes[node] = _Keyframe3D(
             node,
             traj.trajectory_id,
@@ -314,7 +322,7 @@ class Session3D:
             len(traj.keyframes),
             path_m,
             okf,
-            voxel_downsample(cloud.points, self.lidar.map.voxel_size_m),
+            voxel_downsample(points, self.lidar.map.voxel_size_m),
             context,
             self.registration,
         )
@@ -358,11 +366,30 @@ class Session3D:
         return self.graph.optimize_batch()
 
     def trajectory(self, trajectory_id: int) -> tuple[Array, Array]:
-        """(stamps (K,) [s], T_world_sensor (K, 4, 4)) of every cloud, optimised."""
+        """(stamps (K,) [s], T_world_sensor (K, 4, 4)) of every cloud, optimised.
+
+        A cloud between keyframes a and b keeps its odometry offset O_a_cloud plus its
+        share of the correction the graph makes to the odometry's a -> b motion O_a_b:
+        T = T_a O_a_cloud Exp(alpha Log(O_a_b^-1 T_a^-1 T_b)), alpha = (t - t_a) / (t_b - t_a)
+        (so it lands on T_b at b); after the last keyframe alpha = 0. Without the share,
+        each keyframe interval would end in a jump (on the simulated loop, ATE of every
+        cloud with loops 0.063 -> 0.055 m).
+        """
         traj = self._trajectory(trajectory_id)
         poses = self.graph.poses()
-        T = np.array([poses[n] @ off for n, off in zip(traj.nodes, traj.offsets, strict=True)])
-        return np.array(traj.stamps), T.reshape(-1, 4, 4)
+        after = dict(itertools.pairwise(traj.keyframes))
+        T = []
+        for n, off, stamp in zip(traj.nodes, traj.offsets, traj.stamps, strict=True):
+            T_n = poses[n] @ off
+            a_kf = self._keyframes[n]
+            b_kf = self._keyframes.get(after.get(n, -1))
+            if b_kf is not None and b_kf.stamp > stamp > a_kf.stamp:
+                O_a_b = se3_between(a_kf.odometry.T_world_sensor, b_kf.odometry.T_world_sensor)
+                D = np.linalg.inv(O_a_b) @ se3_between(poses[n], poses[b_kf.node_id])
+                alpha = (stamp - a_kf.stamp) / (b_kf.stamp - a_kf.stamp)
+                T_n = T_n @ se3_exp(alpha * se3_log(D))
+            T.append(T_n)
+        return np.array(traj.stamps), np.array(T).reshape(-1, 4, 4)
 
     def keyframe_nodes(self, trajectory_id: int | None = None) -> list[int]:
         if trajectory_id is None:

@@ -38,8 +38,7 @@ def voxel_downsample(points: ArrayLike, voxel_size_m: float) -> Array:
     span = cell.max(axis=0) + 1
     key = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]  # one int per voxel
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    sums = np.zeros((counts.size, 3))
-    np.add.at(sums, inverse, pts)
+    sums = np.column_stack([np.bincount(inverse, pts[:, a], counts.size) for a in range(3)])
     return sums / counts[:, None]
 
 
