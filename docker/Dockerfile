@@ -24,7 +24,14 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY slam ./slam
 COPY server ./server
-RUN pip install . && python -c "import slam, server, open3d, gtsam"
+COPY docker/warm_numba.py /tmp/warm_numba.py
+# numba caches compiled kernels next to the sources, which the service user cannot write
+# (site-packages is root's), and fails at import if no cache dir is writable: give it one
+# in the user's home, warmed here so the first requests do not wait ~40 s for compilation
+ENV NUMBA_CACHE_DIR=/home/slamd/.cache/numba
+RUN pip install . && python -c "import slam, server, open3d, gtsam" \
+    && python /tmp/warm_numba.py && rm /tmp/warm_numba.py \
+    && chown -R slamd:slamd /home/slamd/.cache
 
 USER slamd
 VOLUME ["/data"]

@@ -126,6 +126,8 @@ class MatcherConfig(_Model):
     # convergence: the correction of every coordinate below these for one iteration
     epsilon_xy_m: float = Field(1e-4, gt=0)
     epsilon_theta_rad: float = Field(1e-4, gt=0)
+    # consecutive iterations below epsilon that end a match (seed 000 IV-A's protocol: 5)
+    settle_iterations: int = Field(1, ge=1, le=100)
     # seed 003 Alg. 1: chi-squared gate on the Mahalanobis distance, confidence alpha
     confidence: float = Field(0.95, gt=0.5, lt=1.0)
     # Euclidean association bound for ICP variants and the k-d tree search of pIC
@@ -206,6 +208,10 @@ class LoopClosureConfig(_Model):
     # cost is spread over the scans after it and no single reply waits for all of it;
     # 0 runs each search whole in its keyframe's call
     steps_per_scan: int = Field(1, ge=0, le=1000)
+    # accepted loops are held and enter the iSAM2 together with every n-th keyframe's
+    # update: an update with loops costs ~100 ms late in the Intel log, about as much for
+    # one loop as for ten (Cartographer: optimize_every_n_nodes)
+    insert_every_nodes: int = Field(1, ge=1, le=1000)
 
 
 class GridConfig(_Model):
@@ -232,9 +238,20 @@ class LidarOdometryConfig(_Model):
     max_range_m: float = Field(100.0, gt=0, le=500.0)
     min_range_m: float = Field(1.0, ge=0, le=50.0)
     deskew: bool = Field(True, description="motion-compensate with per-point timestamps")
-    max_points_per_voxel: int = Field(20, ge=1, le=1000)
+    # 10 (kiss-icp: 20) halves the cost of each nearest-neighbour query (27 voxels
+    # searched); the simulated loop's odometry ATE is unchanged (0.095 vs 0.092 m)
+    max_points_per_voxel: int = Field(10, ge=1, le=1000)
     initial_threshold_m: float = Field(2.0, gt=0, le=50.0)
     min_motion_m: float = Field(0.1, ge=0, le=10.0)
+    max_iterations: int = Field(500, ge=1, le=10_000)
+    # ICP stops when the step |dx| < this (kiss-icp: 1e-4); 1e-3 (1 mm, 1 mrad) takes
+    # ~35% fewer iterations for the same odometry ATE on the simulated loop
+    convergence: float = Field(1e-3, gt=0, le=1.0)
+    # deskew the sweep again with its own registered motion while that moves a point at
+    # max_range_m by more than redeskew_tolerance_m (slam.lidar.odometry): on the
+    # simulated loop ~9% of sweeps (the corners' ends), odometry ATE 0.095 -> 0.059 m
+    redeskew_iterations: int = Field(2, ge=0, le=10)
+    redeskew_tolerance_m: float = Field(1.0, gt=0)
     # KISS-ICP's parallel sums are not bitwise reproducible; one thread is, and the
     # service restores a map by replaying it (the same poses to 1e-9)
     max_threads: int = Field(1, ge=0, le=256, description="1: reproducible; 0: all cores")
@@ -269,6 +286,8 @@ class LidarRegistrationConfig(_Model):
     method: str = Field("point_to_plane", pattern="^(point_to_plane|gicp)$")
     voxel_size_m: float = Field(0.5, gt=0, le=10.0)
     max_correspondence_m: float = Field(1.0, gt=0, le=20.0)
+    # 4 voxels: sparse rings need a wide neighbourhood (slam.lidar.registration)
+    normal_radius_m: float = Field(2.0, gt=0, le=50.0)
     max_iterations: int = Field(50, ge=1, le=1000)
     min_fitness: float = Field(0.6, ge=0, le=1)
     max_rmse_m: float = Field(0.5, gt=0)
@@ -327,12 +346,14 @@ class LidarConfig(_Model):
     odometry: LidarOdometryConfig = LidarOdometryConfig()
     keyframe: LidarKeyframeConfig = LidarKeyframeConfig()
     odometry_noise: LidarOdometryNoiseConfig = LidarOdometryNoiseConfig()
+    # with it the keyframe between-factors are consistent per axis on the simulated loop
+    # (mean e^2 / sigma^2 0.3-1.1; the Hessian alone: 2-24, NEES mean 39 for 6 dof)
     between_floor: LidarOdometryNoiseConfig = LidarOdometryNoiseConfig(
         sigma_translation_per_m=0.01,
-        sigma_rotation_per_m_rad=0.002,
+        sigma_rotation_per_m_rad=0.0005,
         sigma_rotation_per_rad=0.02,
         sigma_translation_min_m=0.005,
-        sigma_rotation_min_rad=0.001,
+        sigma_rotation_min_rad=0.0005,
     )
     registration: LidarRegistrationConfig = LidarRegistrationConfig()
     place: ScanContextConfig = ScanContextConfig()

@@ -211,8 +211,8 @@ class LoopClosureSearch(_StepwiseSearch):
     max_candidates: at most this many candidates are matched per new node, nearest first.
     min_inliers, max_error_m: verification of the match (inliers, RMS error [m]).
     kernel: robust kernel of the loop factors.
-    max_gate_checks: at most this many relative() evaluations per search (each costs a
-        joint marginal, ~1-10 ms at 3,000 nodes).
+    max_gate_checks: at most this many nodes are gated per search (their relative poses
+        come from joint marginals, one per batch; ~5-20 ms at 2,000 nodes).
     """
 
     def __init__(
@@ -313,7 +313,8 @@ class LoopClosureSearch(_StepwiseSearch):
     def _candidate_steps(
         self, graph: PoseGraph2D, node: int, eligible: Eligible | None
     ) -> Generator[None, None, list[Candidate]]:
-        """``candidates``, yielding after each gate check.
+        """``candidates``, yielding after each batch of gate checks (one joint marginal
+        for the nearest nodes still to check, as many as candidates are still wanted).
 
         seed 003 V-D takes the nodes within a distance threshold; here the threshold is
         tested statistically: with t the translation of q = (-)x_i (+) x_n and Sigma_t its
@@ -350,19 +351,19 @@ class LoopClosureSearch(_StepwiseSearch):
             near = np.concatenate((near, far[dist[far] <= reach]))
         near = near[np.argsort(dist[near], kind="stable")]
 
+        queue = [int(ids[r]) for r in near]
+        if eligible is not None:
+            queue = [i for i in queue if eligible(i)]
+        queue = queue[: self.max_gate_checks]
         out: list[Candidate] = []
-        checked = 0
-        for r in near:
-            i = int(ids[r])
-            if eligible is not None and not eligible(i):
-                continue
-            if checked >= self.max_gate_checks or len(out) >= self.max_candidates:
-                break
-            checked += 1
-            T_guess, P_guess = graph.relative(i, node)
-            d2 = self._reduced_translation_d2(T_guess, P_guess)
-            if d2 <= self.chi2_candidate:
-                out.append((i, T_guess, P_guess, d2))
+        while queue and len(out) < self.max_candidates:
+            # one joint marginal for as many nodes as candidates are still wanted
+            wanted = self.max_candidates - len(out)
+            batch, queue = queue[:wanted], queue[wanted:]
+            for i, (T_guess, P_guess) in zip(batch, graph.relatives(batch, node), strict=True):
+                d2 = self._reduced_translation_d2(T_guess, P_guess)
+                if d2 <= self.chi2_candidate:
+                    out.append((i, T_guess, P_guess, d2))
             yield
         return out
 

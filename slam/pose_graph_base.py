@@ -118,6 +118,10 @@ class PoseGraphBase:
     relinearize_skip: check for relinearisation every this many updates.
     loop_kernel: the default robust kernel around loop factors.
     loop_iterations: extra iSAM2 iterations (no new factors) after an update with a loop.
+    loop_batch: loops enter the iSAM2 together, at every loop_batch-th update (1: with the
+        next update). An update with loops re-eliminates the Bayes tree from the loops'
+        old nodes to the root, ~100 ms late in the Intel log on a 2-core machine, nearly
+        the same for one loop as for ten: Cartographer's optimize_every_n_nodes.
     factorization: "QR" (default) or "CHOLESKY". Cholesky is ~30 % faster but fails
     ("indeterminant linear system") on long open chains (~2,000 nodes of 0.3 m with
     0.01 rad odometry noise), whose marginals span many orders of magnitude.
@@ -157,6 +161,7 @@ class PoseGraphBase:
         relinearize_threshold: float = 0.02,
         relinearize_skip: int = 1,
         loop_iterations: int = 2,
+        loop_batch: int = 1,
         factorization: str = "QR",
         wildfire_threshold: float = 1e-3,
     ) -> None:
@@ -166,11 +171,13 @@ class PoseGraphBase:
             relinearize_threshold <= 0
             or relinearize_skip < 1
             or loop_iterations < 0
+            or loop_batch < 1
             or wildfire_threshold < 0
         ):
             raise GraphError(
                 f"{type(self).__name__}: relinearize_threshold must be > 0, "
-                "relinearize_skip >= 1, loop_iterations >= 0, wildfire_threshold >= 0"
+                "relinearize_skip >= 1, loop_iterations >= 0, loop_batch >= 1, "
+                "wildfire_threshold >= 0"
             )
         self.loop_kernel = loop_kernel
         self.loop_iterations = loop_iterations
@@ -180,8 +187,10 @@ class PoseGraphBase:
         self._params.setFactorization(factorization)
         self._params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(wildfire_threshold))
         self._isam = gtsam.ISAM2(self._params)
+        self.loop_batch = loop_batch
         self._pending = _Pending()
-        self._loop_pending = False
+        self._held = gtsam.NonlinearFactorGraph()  # loop factors waiting for their update
+        self._updates_since_loops = 0
         # everything ever added, for batch optimisation and errors
         self._factors = gtsam.NonlinearFactorGraph()
         self._edges: list[Edge] = []
@@ -241,13 +250,11 @@ class PoseGraphBase:
     ) -> Edge:
         """A loop closure T_i_j behind a robust kernel (the graph's loop_kernel by default).
 
-        The next ``update`` runs ``loop_iterations`` extra iSAM2 iterations.
+        It enters the iSAM2 with the loop_batch-th update since the last loops went in
+        (or ``update(flush=True)``), followed by ``loop_iterations`` extra iterations.
         """
-        edge = self._add_edge(
-            i, j, EdgeKind.loop, T_i_j, covariance, self.loop_kernel if kernel is None else kernel
-        )
-        self._loop_pending = True
-        return edge
+        kernel = self.loop_kernel if kernel is None else kernel
+        return self._add_edge(i, j, EdgeKind.loop, T_i_j, covariance, kernel)
 
     def _add_edge(
         self,
@@ -273,42 +280,49 @@ class PoseGraphBase:
         T.setflags(write=False)
         cov.setflags(write=False)
         edge = Edge(int(i), int(j), kind, T, cov, kernel)
-        self._pending.factors.add(factor)
-        self._pending.edges.append((int(i), int(j)))
+        if kind is EdgeKind.loop:  # both ends are known nodes: nothing to anchor
+            self._held.add(factor)
+        else:
+            self._pending.factors.add(factor)
+            self._pending.edges.append((int(i), int(j)))
         self._factors.add(factor)
         self._edges.append(edge)
         return edge
 
     # ---------------------------------------------------------------- solving
 
-    @property
-    def loops_pending(self) -> bool:
-        """A loop was added since the last ``update``."""
-        return self._loop_pending
+    def update(self, flush: bool = False) -> bool:
+        """One iSAM2 update with only the factors and values added since the last one,
+        and the held loops if this is the loop_batch-th update since loops last went in
+        (every held loop with ``flush``). Returns whether loops went in.
 
-    def update(self) -> None:
-        """One iSAM2 update with only the factors and values added since the last one.
-
-        After a loop closure, ``loop_iterations`` further iSAM2 iterations (no new factors)
-        let the relinearisation catch up with the large correction. A node that reaches
-        neither a prior nor an optimised node raises GraphError before iSAM2 is touched;
-        should iSAM2 itself fail (GraphError "iSAM2 update failed"), the graph is unusable.
+        After loops, ``loop_iterations`` further iSAM2 iterations (no new factors) let the
+        relinearisation catch up with the large correction. A node that reaches neither a
+        prior nor an optimised node raises GraphError before iSAM2 is touched; should
+        iSAM2 itself fail (GraphError "iSAM2 update failed"), the graph is unusable.
         """
-        if self._pending.empty():
-            return
-        self._check_anchored()
         pending = self._pending
+        if not pending.empty():
+            self._updates_since_loops += 1
+        loops = self._held.size() > 0 and (flush or self._updates_since_loops >= self.loop_batch)
+        if loops:
+            pending.factors.push_back(self._held)
+        if pending.empty():
+            return False
+        self._check_anchored()
         try:
             self._isam.update(pending.factors, pending.values)
-            if self._loop_pending:
-                for _ in range(self.loop_iterations):
-                    self._isam.update()
+            for _ in range(self.loop_iterations if loops else 0):
+                self._isam.update()
         except RuntimeError as exc:  # gtsam's indeterminant system and friends
             raise GraphError(f"iSAM2 update failed: {exc}") from exc
         self._committed.update(pending.nodes)
         self._pending = _Pending()
-        self._loop_pending = False
+        if loops:
+            self._held = gtsam.NonlinearFactorGraph()
+            self._updates_since_loops = 0
         self._invalidate()
+        return loops
 
     def iterate(self, iterations: int = 1) -> None:
         """Extra iSAM2 iterations with no new factors (relinearise, re-solve)."""
@@ -323,7 +337,7 @@ class PoseGraphBase:
 
         Later incremental updates continue from the batch optimum. Returns the final error.
         """
-        self.update()
+        self.update(flush=True)
         if not self._committed:
             return 0.0
         params = gtsam.LevenbergMarquardtParams()
@@ -402,7 +416,10 @@ class PoseGraphBase:
     def joint_covariance(self, i: int, j: int) -> Array:
         """Joint marginal covariance (2 DOF, 2 DOF) of (x_i, x_j), blocks in that order."""
         ki, kj = X(self._check_committed(i)), X(self._check_committed(j))
-        jm = self._isam.jointMarginalCovariance([ki, kj])
+        return self._pair_block(self._isam.jointMarginalCovariance([ki, kj]), ki, kj)
+
+    def _pair_block(self, jm: Any, ki: int, kj: int) -> Array:
+        """The (x_i, x_j) blocks of a joint marginal over these keys and maybe others."""
         d = self.DOF
         P = np.empty((2 * d, 2 * d))
         P[:d, :d] = jm.at(ki, ki)
@@ -416,26 +433,38 @@ class PoseGraphBase:
 
         seed 003 eq. (18): q = (-)x_i (+) x_j (tail-to-tail); eqs. (19)-(21): P = H P_B H^T
         with H = [d q / d x_i, d q / d x_j] and P_B the joint marginal of (x_i, x_j), so the
-        correlation between the two poses is kept (iSAM2 gives the joint cheaply).
+        correlation between the two poses is kept.
         """
-        if i == j:
-            raise GraphError(f"relative: i and j are the same node {i}")
-        P_B = self.joint_covariance(i, j)
+        return self.relatives([i], j)[0]
+
+    def relatives(self, nodes: Sequence[int], j: int) -> list[tuple[Array, Array]]:
+        """``relative(i, j)`` for each i of nodes, from one joint marginal of them all: the
+        Bayes-tree paths to the root are shared, so on a 2,000-node Intel graph six
+        candidates cost ~4x less this way than pair by pair."""
+        kj = X(self._check_committed(j))
+        keys = []
+        for i in nodes:
+            if i == j:
+                raise GraphError(f"relative: i and j are the same node {i}")
+            keys.append(X(self._check_committed(i)))
+        jm = self._isam.jointMarginalCovariance([*keys, kj])
         # P_B is the covariance of the iSAM2 linearisation point's local coordinates, so H
         # is taken there too: mixing it with H at the estimate (which may differ by up to
         # the relinearisation threshold) breaks the cancellation that makes P small for
         # close nodes far from the prior.
         lin = self._isam.getLinearizationPoint()
-        lin_i, lin_j = self._at(lin, X(i)), self._at(lin, X(j))
+        lin_j, x_j = self._at(lin, kj), self._to_gtsam(self.pose(j))
         d = self.DOF
-        H_i = np.zeros((d, d), order="F")
-        H_j = np.zeros((d, d), order="F")
-        lin_i.between(lin_j, H_i, H_j)
-        H = np.hstack((H_i, H_j))
-        P = H @ P_B @ H.T
-        x_i, x_j = self._to_gtsam(self.pose(i)), self._to_gtsam(self.pose(j))
-        q = x_i.between(x_j)  # seed 003 eq. (18)
-        return self._from_gtsam(q), 0.5 * (P + P.T)
+        out = []
+        for i, ki in zip(nodes, keys, strict=True):
+            H_i = np.zeros((d, d), order="F")
+            H_j = np.zeros((d, d), order="F")
+            self._at(lin, ki).between(lin_j, H_i, H_j)
+            H = np.hstack((H_i, H_j))
+            P = H @ self._pair_block(jm, ki, kj) @ H.T
+            q = self._to_gtsam(self.pose(i)).between(x_j)  # seed 003 eq. (18)
+            out.append((self._from_gtsam(q), 0.5 * (P + P.T)))
+        return out
 
     # ---------------------------------------------------------------- errors
 

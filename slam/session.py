@@ -6,9 +6,9 @@ has moved far enough; every other scan is folded into its keyframe and keeps its
 relative to it, so each input scan has an output pose that follows the optimised graph.
 Several trajectories share one graph; loop closures are searched across all of them.
 A keyframe's loop search is spread over the scans that follow it (a few steps each), so
-no reply waits for a whole search; the loops it accepts join the next keyframe's iSAM2
-update. The steps are counted, not timed, so a replay of the same scans gives the same
-graph.
+no reply waits for a whole search; the loops it accepts are held and join the iSAM2
+update of every loop_closure.insert_every_nodes-th keyframe. The steps are counted, not
+timed, so a replay of the same scans gives the same graph.
 """
 
 from __future__ import annotations
@@ -54,8 +54,8 @@ class ScanUpdate:
     pose: T_world_base of this scan after this update (x, y, theta).
     loop_closures, proposed_loops, verified_loops: what the loop searches that finished
     during this call found; a keyframe's search runs over the scans after it, so they
-    may belong to an earlier keyframe (each LoopClosure names its nodes). Its loops
-    move the graph at the next keyframe's update (or at finish_loop_searches).
+    may belong to an earlier keyframe (each LoopClosure names its nodes). They move the
+    graph with a later keyframe's update (see the module doc), or finish_loop_searches.
     """
 
     trajectory_id: int
@@ -153,7 +153,7 @@ class Session:
         # loop-closure matches start from the graph's guess, not from odometry
         self.loop_matcher = make_matcher(c.matcher.model_copy(update={"odometry_prior": False}))
         self.loop_closer = make_loop_closer(c.loop_closure)
-        self.graph = PoseGraph2D()
+        self.graph = PoseGraph2D(loop_batch=c.loop_closure.insert_every_nodes)
         self.stats = SessionStats()
         self._trajectories: dict[int, _Trajectory] = {}
         self._keyframes: dict[int, _Keyframe] = {}
@@ -255,11 +255,11 @@ class Session:
         return done
 
     def finish_loop_searches(self) -> tuple[LoopClosure, ...]:
-        """Run every pending loop search to its end and put its loops into the graph;
-        the loops they accepted."""
+        """Run every pending loop search to its end and put every held loop into the
+        graph; the loops these searches accepted."""
         accepted = self._advance_loops(finish=True).accepted
-        self.graph.update()
-        self._refresh_local_maps()
+        if self.graph.update(flush=True):
+            self._refresh_local_maps()
         return accepted
 
     def _match_local(
@@ -302,9 +302,7 @@ class Session:
             )
             if result is not None:
                 self.graph.add_scan_match(prev, node, result.T_ref_new, result.covariance)
-        loops = self.graph.loops_pending
-        self.graph.update()
-        if loops:
+        if self.graph.update():  # with the loops held since the last batch
             self._refresh_local_maps()
         self._keyframes[node] = _Keyframe(node, traj.trajectory_id, scan.stamp, scan, T_bl, points)
         traj.keyframes.append(node)

@@ -130,6 +130,29 @@ def test_graph_error_is_zero_at_the_optimum() -> None:
     assert [e.kind for e in g.edges].count(EdgeKind.loop) == 1
 
 
+def test_loops_are_held_until_the_loop_batch_th_update(rng: np.random.Generator) -> None:
+    gt = square(laps=2)
+    n = len(gt) - 1
+    g, _ = chain(gt[: n - 2], rng, PoseGraph2D(loop_batch=3))
+    g.add_loop(0, 1, between(gt[0], gt[1]), LOOP)
+    assert g.update()  # no loops went in yet: the first ones go in at once
+
+    def step(k: int) -> bool:
+        z = between(gt[k - 1], gt[k])
+        g.add_node(k, compose(g.pose(k - 1), z))
+        g.add_odometry(k - 1, k, z, ODO)
+        return g.update()
+
+    drifted = g.pose(n - 3).copy()
+    g.add_loop(0, n - 3, between(gt[0], gt[n - 3]), LOOP)
+    assert not step(n - 2) and not step(n - 1)  # held for two updates
+    np.testing.assert_allclose(g.pose(n - 3), drifted, atol=1e-6)
+    assert step(n)  # the third takes it in: the loop pulls the drifted node
+    assert np.hypot(*(g.pose(n - 3) - drifted)[:2]) > 0.2
+    g.add_loop(1, n, between(gt[1], gt[n]), LOOP)
+    assert g.update(flush=True) and not g.update(flush=True)
+
+
 def test_loop_factor_reduces_drift(rng: np.random.Generator) -> None:
     gt = square(laps=2)
     n = len(gt) - 1
@@ -218,6 +241,19 @@ def test_relative_matches_joint_marginal_and_jacobians() -> None:
         assert_cov_close(P, brute_relative_cov(M, est, i, j), 1e-5)
         np.testing.assert_allclose(P, P.T)
         assert np.all(np.linalg.eigvalsh(P) > 0)
+
+
+def test_relatives_of_many_nodes_are_the_brute_force_pairs() -> None:
+    # one joint marginal over several nodes holds the same pair blocks as each pair's own
+    g, _ = loopy_graph(relinearize_threshold=1e-6, wildfire_threshold=0.0)
+    est = g.estimate()
+    M = brute_marginals(g, est)
+    nodes = [0, 3, 12, 19]
+    for i, (q, P) in zip(nodes, g.relatives(nodes, 7), strict=True):
+        np.testing.assert_allclose(q, between(g.pose(i), g.pose(7)), atol=1e-12)
+        assert_cov_close(P, brute_relative_cov(M, est, i, 7), 1e-5)
+    with pytest.raises(GraphError, match="same node 7"):
+        g.relatives([3, 7], 7)
 
 
 def test_relative_covariance_of_a_chain_is_the_compounded_odometry() -> None:

@@ -88,10 +88,10 @@ def test_loop_searches_are_spread_one_step_per_scan_plus_the_backlog():
             steps += 1
             yield
 
-    def counted_update():
+    def counted_update(**kwargs):
         nonlocal updates
         updates += 1
-        graph_update()
+        return graph_update(**kwargs)
 
     search = session.loop_closer.steps
     session.loop_closer.steps = lambda *a, **k: counting(search(*a, **k))
