@@ -50,7 +50,7 @@ PointArrays = tuple[Array, Array]  # xy (N, 2) [m], cov (N, 2, 2) [m^2]
 # seed 000, section IV-A: the protocol's constants
 NOISE_M, OUTLIER_M, OUTLIER_FRACTION = 0.025, 0.5, 0.10
 FAIL_XY_M, FAIL_THETA_RAD = 0.02, 0.02
-MAX_ITERATIONS, EPSILON = 300, 5e-4
+MAX_ITERATIONS, EPSILON, SETTLE_ITERATIONS = 300, 5e-4, 5
 CORRIDOR_RATIO = 0.05  # corridor_like: smallest / largest eigenvalue of the normals' scatter
 
 
@@ -146,6 +146,7 @@ def build(method: str, overrides: dict[str, object]) -> Matcher | str:
                 "max_iterations": MAX_ITERATIONS,
                 "epsilon_xy_m": EPSILON,
                 "epsilon_theta_rad": EPSILON,
+                "settle_iterations": SETTLE_ITERATIONS,
                 **overrides,
             }
         )
@@ -543,9 +544,10 @@ def main() -> int:
         f"MatcherConfig overrides: {overrides or 'none'}"
     )
     print(
-        f"protocol: seed 000 IV-A; max {MAX_ITERATIONS} iterations, epsilon {EPSILON} (m, rad) "
-        "per coordinate. DIFFERENCE: our matchers stop after ONE iteration below epsilon, the "
-        "paper after 5 consecutive ones. Fail: final error > 0.02 m or > 0.02 rad. Points: "
+        f"protocol: seed 000 IV-A; max {MAX_ITERATIONS} iterations, stop after "
+        f"{SETTLE_ITERATIONS} consecutive iterations below epsilon {EPSILON} (m, rad) per "
+        "coordinate (matchers without settle_iterations: after one). Fail: final error "
+        "> 0.02 m or > 0.02 rad. Points: "
         f"RangeBearingNoise defaults, max range {args.max_range_m} m (paper: 6 m); P_init sigma = "
         f"{'half-width' if args.p_init == 'halfwidth' else 'half-width / sqrt(3)'} of the range. "
         "Times include the reference's k-d tree / normals (built on first use in each match)."

@@ -20,6 +20,9 @@ from slam.geometry import Array
 
 FloatArray = NDArray[np.float64]
 
+# Points2D.normals: the line through each point is fitted to at most this many neighbours
+NORMAL_NEIGHBOURS = 8
+
 
 @dataclass(frozen=True)
 class RangeBearingNoise:
@@ -179,29 +182,62 @@ class Points2D:
 
     @cached_property
     def normals(self) -> FloatArray:
-        """(N, 2) unit normals of the local line through each point's neighbours.
+        """(N, 2) unit normals of the local line through each point's neighbours (of the
+        NORMAL_NEIGHBOURS nearest, those within normal_radius_m, the point included).
 
         Rows are NaN where fewer than 3 neighbours lie within normal_radius_m.
         """
-        n = len(self)
-        normals = np.full((n, 2), np.nan)
-        if n < 3:
-            return normals
-        k = min(8, n)
-        d, idx = self.tree.query(self.xy, k=k)
-        ok = (d <= self.normal_radius_m).sum(axis=1) >= 3
-        w = (d <= self.normal_radius_m)[..., None]
-        nb = self.xy[idx]
-        cnt = w.sum(axis=1)
-        mean = (nb * w).sum(axis=1) / np.maximum(cnt, 1)
-        dev = (nb - mean[:, None, :]) * w
-        sxx = (dev[..., 0] ** 2).sum(axis=1)
-        syy = (dev[..., 1] ** 2).sum(axis=1)
-        sxy = (dev[..., 0] * dev[..., 1]).sum(axis=1)
-        # smallest-eigenvalue eigenvector of [[sxx, sxy], [sxy, syy]]
-        angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy) + 0.5 * np.pi
-        normals[ok] = np.column_stack((np.cos(angle), np.sin(angle)))[ok]
-        return normals
+        # the matchers' neighbour grid, shared with them (it imports this module)
+        from slam.matching.associate import reference_model
+
+        if len(self) < 3:
+            return np.full((len(self), 2), np.nan)
+        d, idx = reference_model(self).neighbours(
+            self.xy, min(NORMAL_NEIGHBOURS, len(self)), self.normal_radius_m
+        )
+        return _normals(self.xy, d, idx, self.normal_radius_m)
+
+
+@njit(cache=True, error_model="numpy")
+def line_scatter(
+    pts: FloatArray, d: FloatArray, idx: NDArray[np.intp], i: int, radius_m: float
+) -> tuple[int, float, float, float, float, float]:
+    """The neighbours of point i within radius_m: (m, mean_x, mean_y, s_xx, s_xy, s_yy),
+    their count, mean [m] and scatter sum (p - mean)(p - mean)^T [m^2].
+
+    pts: (M, 2) [m]; d, idx: (M, k) each point's k nearest neighbours (a miss has an
+    infinite d). Their least-squares line runs along 0.5 atan2(2 s_xy, s_xx - s_yy).
+    """
+    m, mean_x, mean_y = 0, 0.0, 0.0
+    for k in range(d.shape[1]):
+        if d[i, k] <= radius_m:
+            m += 1
+            mean_x += pts[idx[i, k], 0]
+            mean_y += pts[idx[i, k], 1]
+    if m == 0:
+        return 0, 0.0, 0.0, 0.0, 0.0, 0.0
+    mean_x, mean_y = mean_x / m, mean_y / m
+    s_xx = s_xy = s_yy = 0.0
+    for k in range(d.shape[1]):
+        if d[i, k] <= radius_m:
+            dev_x, dev_y = pts[idx[i, k], 0] - mean_x, pts[idx[i, k], 1] - mean_y
+            s_xx += dev_x * dev_x
+            s_xy += dev_x * dev_y
+            s_yy += dev_y * dev_y
+    return m, mean_x, mean_y, s_xx, s_xy, s_yy
+
+
+@njit(cache=True, error_model="numpy")
+def _normals(pts: FloatArray, d: FloatArray, idx: NDArray[np.intp], radius_m: float) -> FloatArray:
+    """Points2D.normals from each point's neighbours d, idx (M, k) (line_scatter)."""
+    normals = np.full((pts.shape[0], 2), np.nan)
+    for i in range(pts.shape[0]):
+        m, _, _, s_xx, s_xy, s_yy = line_scatter(pts, d, idx, i, radius_m)
+        if m >= 3:
+            # the smallest-eigenvalue eigenvector of [[s_xx, s_xy], [s_xy, s_yy]]
+            angle = 0.5 * np.arctan2(2.0 * s_xy, s_xx - s_yy) + 0.5 * np.pi
+            normals[i, 0], normals[i, 1] = np.cos(angle), np.sin(angle)
+    return normals
 
 
 @njit(cache=True, error_model="numpy")

@@ -14,6 +14,7 @@ from synthetic import (
 )
 
 from slam.geometry import between, compose
+from slam.matching.associate import Settling
 from slam.matching.icp import PointToLineICP, PointToPointICP
 from slam.scan import Points2D
 
@@ -116,3 +117,33 @@ def test_point_to_line_corridor_is_long_along_the_corridor() -> None:
     r = PointToLineICP().match(ref, new, T_ref_new + [0.0, 0.01, 0.005], P_INIT)
     sigma = np.sqrt(np.diag(r.covariance))
     assert sigma[0] > 5.0 * sigma[1]
+
+
+@pytest.mark.parametrize("settle_iterations", [1, 5])
+def test_settling_needs_that_many_consecutive_small_steps(settle_iterations: int) -> None:
+    """seed 000 IV-A's rule: a step above epsilon starts the count again."""
+    settle = Settling(1e-3, 1e-3, settle_iterations=settle_iterations)
+    q = np.zeros(3)
+    steps = [0.1, 1e-4, 1e-4, 0.05] + [1e-4] * 6  # x corrections [m]
+    settled_at = None
+    for k, step in enumerate(steps):
+        q_prev, q = q, q + np.array([step, 0.0, 0.0])
+        if settle(q_prev, q) is not None:
+            settled_at = k
+            break
+    assert settled_at == (1 if settle_iterations == 1 else 3 + settle_iterations)
+
+
+def test_more_settle_iterations_never_end_a_match_earlier() -> None:
+    rng = np.random.default_rng(4)
+    T_world_ref = room_pose(rng)
+    ref = simulate_scan(WORLD, T_world_ref, rng).to_points()
+    new = simulate_scan(WORLD, compose(T_world_ref, T_REF_NEW), rng).to_points()
+    once = PointToLineICP(max_correspondence_m=1.0).match(ref, new, np.zeros(3), P_INIT)
+    five = PointToLineICP(max_correspondence_m=1.0, settle_iterations=5).match(
+        ref, new, np.zeros(3), P_INIT
+    )
+    assert once.converged and five.converged
+    assert five.iterations >= once.iterations + 4
+    e = between(T_REF_NEW, five.T_ref_new)
+    assert np.hypot(e[0], e[1]) < 0.02 and abs(e[2]) < np.deg2rad(0.3)

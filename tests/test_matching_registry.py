@@ -33,11 +33,13 @@ def test_make_matcher_builds_each_method_with_the_config_numbers(method, cls) ->
         min_inliers=40,
         epsilon_xy_m=2e-4,
         epsilon_theta_rad=3e-4,
+        settle_iterations=5,
     )
     m = make_matcher(config)
     assert isinstance(m, cls) and m.name == method.value
     assert m.max_iterations == 17 and m.max_correspondence_m == 0.7 and m.min_inliers == 40
     assert m.epsilon_xy_m == 2e-4 and m.epsilon_theta_rad == 3e-4
+    assert m.settle_iterations == 5
 
 
 def test_make_matcher_reads_the_pic_and_icp_specific_fields() -> None:

@@ -64,6 +64,27 @@ def test_normals_of_a_straight_wall():
     np.testing.assert_allclose(np.abs(n[:, 1]), 1.0, atol=1e-9)
 
 
+def test_normals_are_the_line_fit_of_the_neighbours_within_the_radius():
+    """Brute force: of the 8 nearest, those within normal_radius_m; the normal is the
+    smallest-eigenvalue eigenvector of their scatter; NaN with fewer than 3."""
+    rng = np.random.default_rng(2)
+    xy = np.vstack((rng.uniform(-2.0, 2.0, (150, 2)), [[10.0, 10.0]]))  # one lone point
+    pts = Points2D.isotropic(xy, 0.01)
+    n = pts.normals
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    for i in range(len(xy)):
+        near = np.argsort(d[i], kind="stable")[:8]
+        near = near[d[i, near] <= pts.normal_radius_m]
+        if near.size < 3:
+            assert np.all(np.isnan(n[i]))
+            continue
+        dev = xy[near] - xy[near].mean(axis=0)
+        w, v = np.linalg.eigh(dev.T @ dev)
+        assert abs(abs(float(v[:, 0] @ n[i])) - 1.0) < 1e-9
+    finite = int(np.isfinite(n[:-1, 0]).sum())
+    assert np.all(np.isnan(n[-1])) and 50 < finite < 150  # both cases are tested
+
+
 def test_voxel_downsample_keeps_one_point_per_cell():
     xy = np.array([[0.01, 0.01], [0.02, 0.03], [0.2, 0.2], [0.21, 0.22]])
     down = Points2D.isotropic(xy, 0.01).voxel_downsample(0.1)

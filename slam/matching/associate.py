@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from slam.errors import MatchError
 from slam.geometry import Array, wrap_angle
 from slam.matching.kernels import Grid
-from slam.scan import Points2D, rotate_cov_point
+from slam.scan import NORMAL_NEIGHBOURS, Points2D, line_scatter, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
 
@@ -71,7 +71,7 @@ class ReferenceModel:
         if self.size < 3:
             return Surface(np.hstack((self.xy_pad, self.cov_pad, np.zeros((self.size + 1, 2)))))
         pts = self.xy_pad[:-1]
-        d, idx = self.neighbours(pts, min(8, self.size), self._normal_radius_m)
+        d, idx = self.neighbours(pts, min(NORMAL_NEIGHBOURS, self.size), self._normal_radius_m)
         return Surface(_surface_rows(pts, self._cov, d, idx, self._normal_radius_m))
 
 
@@ -89,25 +89,12 @@ def _surface_rows(
     for i in range(M):
         rows[i, 0], rows[i, 1] = pts[i, 0], pts[i, 1]
         rows[i, 2], rows[i, 3], rows[i, 4] = cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 1]
-        m, mean_x, mean_y = 0, 0.0, 0.0
-        for k in range(d.shape[1]):
-            if d[i, k] <= radius_m:
-                m += 1
-                mean_x += pts[idx[i, k], 0]
-                mean_y += pts[idx[i, k], 1]
+        m, mean_x, mean_y, s_xx, s_xy, s_yy = line_scatter(pts, d, idx, i, radius_m)
         if m < 2:
             # no neighbour within radius_m (clutter; grazing or distant walls sampled
             # metres apart): nothing says where its surface lies; moved out of every gate
             rows[i, 0] = rows[i, 1] = _OUT_OF_REACH_M
             continue
-        mean_x, mean_y = mean_x / m, mean_y / m
-        s_xx = s_xy = s_yy = 0.0
-        for k in range(d.shape[1]):
-            if d[i, k] <= radius_m:
-                dev_x, dev_y = pts[idx[i, k], 0] - mean_x, pts[idx[i, k], 1] - mean_y
-                s_xx += dev_x * dev_x
-                s_xy += dev_x * dev_y
-                s_yy += dev_y * dev_y
         phi = 0.5 * np.arctan2(2.0 * s_xy, s_xx - s_yy)  # direction of the line
         t_x, t_y = np.cos(phi), np.sin(phi)
         n_x, n_y = -t_y, t_x
@@ -253,23 +240,39 @@ def step_converged(dq: Array, epsilon_xy_m: float, epsilon_theta_rad: float) -> 
 class Settling:
     """Decides when an iterative matcher has settled; one per match call.
 
-    Settled after q_k -> q_{k+1}: the correction is below epsilon; or q_{k+1} is within
-    epsilon of an estimate of the last max_cycle iterations, i.e. a few association sets
-    alternate (points on the boundary between two partners) and the iteration cycles
-    among fixed points a fraction of a millimetre apart; then their mean is returned.
+    A step q_k -> q_{k+1} is small when its correction is below epsilon, or when q_{k+1}
+    is within epsilon of an estimate of the last max_cycle iterations, i.e. a few
+    association sets alternate (points on the boundary between two partners) and the
+    iteration cycles among fixed points a fraction of a millimetre apart. Settled after
+    settle_iterations consecutive small steps (seed 000, section IV-A: 5; 1 stops at the
+    first); the estimate is q_{k+1}, or the mean of the cycle if the last step closed one.
     """
 
-    def __init__(self, epsilon_xy_m: float, epsilon_theta_rad: float, max_cycle: int = 6):
+    def __init__(
+        self,
+        epsilon_xy_m: float,
+        epsilon_theta_rad: float,
+        max_cycle: int = 6,
+        settle_iterations: int = 1,
+    ):
         self.epsilon_xy_m = epsilon_xy_m
         self.epsilon_theta_rad = epsilon_theta_rad
         self.max_cycle = max_cycle
+        self.settle_iterations = settle_iterations
         self._history: list[Array] = []
+        self._small = 0  # consecutive small steps so far
 
     def __call__(self, q_prev: Array, q: Array) -> Array | None:
         """The final estimate if settled after the step q_prev -> q, else None."""
-        eps_xy, eps_th = self.epsilon_xy_m, self.epsilon_theta_rad
         self._history.append(q_prev)
         del self._history[: -self.max_cycle]
+        final = self._small_step(q)
+        self._small = self._small + 1 if final is not None else 0
+        return final if self._small >= self.settle_iterations else None
+
+    def _small_step(self, q: Array) -> Array | None:
+        """q if q_prev -> q was small, the cycle's mean if it closed a cycle, else None."""
+        eps_xy, eps_th = self.epsilon_xy_m, self.epsilon_theta_rad
         for back, q_old in enumerate(reversed(self._history)):
             dq = q - q_old
             dq[2] = wrap_angle(dq[2])

@@ -67,6 +67,7 @@ class _ICPBase:
         max_correspondence_m: float = 0.5,
         min_inliers: int = 30,
         trim_factor: float = 3.0,
+        settle_iterations: int = 1,
     ) -> None:
         self.max_iterations = max_iterations
         self.epsilon_xy_m = epsilon_xy_m
@@ -74,6 +75,13 @@ class _ICPBase:
         self.max_correspondence_m = max_correspondence_m
         self.min_inliers = max(min_inliers, 3)
         self.trim_factor = trim_factor
+        self.settle_iterations = settle_iterations
+
+    def _settling(self) -> Settling:
+        """Consecutive steps below epsilon that end the match: settle_iterations."""
+        return Settling(
+            self.epsilon_xy_m, self.epsilon_theta_rad, settle_iterations=self.settle_iterations
+        )
 
     def _result(
         self,
@@ -118,7 +126,7 @@ class PointToPointICP(_ICPBase):
         r, n = reference.xy, new.xy
         q = T_init.copy()
         converged = False
-        settle = Settling(self.epsilon_xy_m, self.epsilon_theta_rad)
+        settle = self._settling()
         for k in range(1, self.max_iterations + 1):
             c, _, _ = compound(q, n)
             i, j = _trim_point_pairs(
@@ -201,7 +209,7 @@ class PointToLineICP(_ICPBase):
         normals, r, n = reference.normals, reference.xy, new.xy
         q = T_init.copy()
         converged = False
-        settle = Settling(self.epsilon_xy_m, self.epsilon_theta_rad)
+        settle = self._settling()
         for k in range(1, self.max_iterations + 1):
             c, _, _ = compound(q, n)
             i, j = nearest(reference, c, self.max_correspondence_m)

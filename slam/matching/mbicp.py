@@ -140,6 +140,7 @@ class MbICPMatcher:
     new point. trim_fraction: share of the pairs with the largest d_ap dropped per
     iteration (0 keeps all). requery_m [m]: the neighbours are queried again once some
     c_i moved this far since the last query; until then its candidates are re-ranked.
+    settle_iterations: consecutive steps below epsilon that end the match (Settling).
     """
 
     name = "mbicp"
@@ -156,6 +157,7 @@ class MbICPMatcher:
         candidates: int = 4,
         trim_fraction: float = 0.05,
         requery_m: float = 0.05,
+        settle_iterations: int = 1,
     ) -> None:
         self.L_m = L_m
         self.max_iterations = max_iterations
@@ -166,6 +168,7 @@ class MbICPMatcher:
         self.candidates = candidates
         self.trim_fraction = trim_fraction
         self.requery_m = requery_m
+        self.settle_iterations = settle_iterations
 
     def match(
         self, reference: Points2D, new: Points2D, T_init: ArrayLike, P_init: ArrayLike
@@ -187,7 +190,9 @@ class MbICPMatcher:
         q[2] = wrap_angle(q[2])
         c_query = np.full_like(n, np.inf)
         converged = False
-        settle = Settling(self.epsilon_xy_m, self.epsilon_theta_rad)
+        settle = Settling(
+            self.epsilon_xy_m, self.epsilon_theta_rad, settle_iterations=self.settle_iterations
+        )
         for k in range(1, self.max_iterations + 1):
             c, _, _ = compound(q, n)  # c_i = q_k (+) n_i
             if np.max(np.sum((c - c_query) ** 2, axis=1)) > self.requery_m**2:

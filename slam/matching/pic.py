@@ -82,6 +82,7 @@ class PICMatcher:
     candidates: the k nearest reference points examined per new point.
     confidence: alpha of the chi2_{2,alpha} compatibility gate.
     requery_m [m]: reuse the last candidate lists while no c_i moved more than this.
+    settle_iterations: consecutive steps below epsilon that end a stage (Settling).
     use_prior: minimise the cost plus (q - T_init)^T Pq^-1 (q - T_init), the MAP
         estimate under the prior N(T_init, P_init): along a direction the scan does not
         constrain (a corridor) q then stays with the odometry instead of sliding with
@@ -103,6 +104,7 @@ class PICMatcher:
         candidates: int = 4,
         requery_m: float = 0.02,
         use_prior: bool = False,
+        settle_iterations: int = 1,
     ) -> None:
         self.max_iterations = max_iterations
         self.epsilon_xy_m = epsilon_xy_m
@@ -113,6 +115,12 @@ class PICMatcher:
         self.candidates = candidates
         self.requery_m = requery_m
         self.use_prior = use_prior
+        self.settle_iterations = settle_iterations
+
+    def _settling(self) -> Settling:
+        return Settling(
+            self.epsilon_xy_m, self.epsilon_theta_rad, settle_iterations=self.settle_iterations
+        )
 
     def match(
         self, reference: Points2D, new: Points2D, T_init: ArrayLike, P_init: ArrayLike
@@ -138,7 +146,7 @@ class PICMatcher:
         prior = _Prior(q.copy(), np.linalg.inv(Pq)) if self.use_prior else None
         q_query, idx, miss = q, np.empty((0, 0), np.intp), np.empty((0, 0), bool)
         converged = refining = False
-        settle = Settling(self.epsilon_xy_m, self.epsilon_theta_rad)
+        settle = self._settling()
         for k in range(1, self.max_iterations + 1):
             if k == 1 or _moved_m(q, q_query, reach_m) > self.requery_m:
                 c, _, _ = compound(q, n)  # c_i = q_k (+) n_i
@@ -164,7 +172,7 @@ class PICMatcher:
                 # noise, H^-1 (not s^2 H^-1: while pairs are still wrong s^2 is large)
                 refining = True
                 Pq = hessian_covariance_params(H, chi2, 2 * pairs, s2_min=1.0)
-                settle = Settling(self.epsilon_xy_m, self.epsilon_theta_rad)
+                settle = self._settling()
         return MatchResult(
             T_ref_new=q,
             # eq. (10): measurement noise only, the prior Pq is not in H

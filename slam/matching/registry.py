@@ -69,6 +69,7 @@ def _local(c: MatcherConfig, method: RefineMethod) -> Matcher:
         epsilon_theta_rad=c.epsilon_theta_rad,
         max_correspondence_m=c.max_correspondence_m,
         min_inliers=c.min_inliers,
+        settle_iterations=c.settle_iterations,
     )
     if method is RefineMethod.pic:
         return PICMatcher(
