@@ -123,7 +123,8 @@ class NoiseConfig(_Model):
 class MatcherConfig(_Model):
     method: MatcherMethod = MatcherMethod.pic
     max_iterations: int = Field(40, ge=1, le=1000)
-    # convergence: the correction of every coordinate below these for one iteration
+    # convergence: the correction of every coordinate below these for settle_iterations
+    # consecutive iterations
     epsilon_xy_m: float = Field(1e-4, gt=0)
     epsilon_theta_rad: float = Field(1e-4, gt=0)
     # consecutive iterations below epsilon that end a match (seed 000 IV-A's protocol: 5)
@@ -211,7 +212,12 @@ class LoopClosureConfig(_Model):
     # accepted loops are held and enter the iSAM2 together with every n-th keyframe's
     # update: an update with loops costs ~100 ms late in the Intel log, about as much for
     # one loop as for ten (Cartographer: optimize_every_n_nodes)
-    insert_every_nodes: int = Field(1, ge=1, le=1000)
+    insert_every_nodes: int = Field(10, ge=1, le=1000)
+    # search loops from every n-th keyframe only (Cartographer samples its constraint
+    # search too: sampling_ratio); each search costs joint marginals and matches. Intel
+    # offline with (10, 3) instead of (1, 1): the same 0.0131 m / 0.21 deg, 2x less CPU,
+    # p99 per scan 87 -> 38 ms (loaded 2-core machine, process time)
+    search_every_nodes: int = Field(3, ge=1, le=100)
 
 
 class GridConfig(_Model):

@@ -218,15 +218,16 @@ class Session:
             return self._record(traj, scan, node, False, result, used, self._advance_loops())
 
         node = self._add_keyframe(traj, scan, T_bl, points, odom, result if used else None)
-        steps = self.loop_closer.steps(
-            self.graph,
-            node,
-            self._loop_reference,
-            points,
-            self.loop_matcher,
-            lambda i: self._eligible_for_loop(node, i),
-        )
-        self._loop_searches.append(steps)
+        if node % self.config.loop_closure.search_every_nodes == 0:
+            steps = self.loop_closer.steps(
+                self.graph,
+                node,
+                self._loop_reference,
+                points,
+                self.loop_matcher,
+                lambda i: self._eligible_for_loop(node, i),
+            )
+            self._loop_searches.append(steps)
         return self._record(traj, scan, node, True, result, used, self._advance_loops())
 
     def _advance_loops(self, finish: bool = False) -> _LoopProgress:

@@ -16,6 +16,7 @@ corridor); such a match is reported as not converged.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, replace
 
 import numba
@@ -34,6 +35,12 @@ class _Field:
     L: Array
     origin: Array
     resolution_m: float
+
+
+# each reference's (fine, coarse) fields per (resolution, sigma, coarse factor), kept while
+# the Points2D lives
+_FIELDS: weakref.WeakKeyDictionary[Points2D, dict[tuple[float, float, int], tuple[_Field, _Field]]]
+_FIELDS = weakref.WeakKeyDictionary()
 
 
 class CorrelativeMatcher:
@@ -80,8 +87,7 @@ class CorrelativeMatcher:
         if len(reference) < 3 or len(new) < 3:
             return MatchResult(T_init, P_init, False, 0, 0, float("inf"), self.name)
         xy = new.xy[:: max(1, len(new) // self.max_points)]
-        fine = self._field(reference)
-        coarse = _coarsen(fine, self.coarse_factor)
+        fine, coarse = self._fields(reference)
         r = float(np.percentile(np.hypot(xy[:, 0], xy[:, 1]), 95))
         # the coarse cells are 4x larger: half the points tell them apart as well
         hyps = self._search(
@@ -110,6 +116,16 @@ class CorrelativeMatcher:
         return replace(refined, converged=converged, method=f"correlative+{refined.method}")
 
     # ------------------------------------------------------------------ internals
+
+    def _fields(self, reference: Points2D) -> tuple[_Field, _Field]:
+        """The fine and coarse fields of this reference, kept while it lives: the next
+        keyframes search the same loop-closure submaps again."""
+        key = (self.resolution_m, self.sigma_m, self.coarse_factor)
+        kept = _FIELDS.setdefault(reference, {})
+        if key not in kept:
+            fine = self._field(reference)
+            kept[key] = (fine, _coarsen(fine, self.coarse_factor))
+        return kept[key]
 
     def _field(self, reference: Points2D) -> _Field:
         res = self.resolution_m
