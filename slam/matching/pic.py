@@ -154,11 +154,11 @@ class PICMatcher:
                 miss, q_query = np.isinf(dist), q
             # ICNN and eq. (8): H and chi2 of the measurement noise alone (eq. 10 and
             # the tests); in stage 1 also H_1, g_1 with eq. (3)'s weights as published
-            H, g, chi2, H_1, g_1, pairs, rms_m = _icnn_normal_equations(
+            H, g, chi2, H_1, g_1, n_pairs, rms_m = _icnn_normal_equations(
                 rows, idx, miss, n, P_n, q, Pq, self.gate, not refining
             )
-            if pairs < self.min_inliers:
-                return failed_result(self.name, T_init, P_init, k, pairs, rms_m)
+            if n_pairs < self.min_inliers:
+                return failed_result(self.name, T_init, P_init, k, n_pairs, rms_m)
             # eq. (9): one Gauss-Newton step towards q_min
             dq = _step(H if refining else H_1, g if refining else g_1, q, prior)
             q_prev, q = q, q + dq
@@ -171,15 +171,15 @@ class PICMatcher:
                 # stage 2: the step is inside the 1-sigma ellipsoid of the measurement
                 # noise, H^-1 (not s^2 H^-1: while pairs are still wrong s^2 is large)
                 refining = True
-                Pq = hessian_covariance_params(H, chi2, 2 * pairs, s2_min=1.0)
+                Pq = hessian_covariance_params(H, chi2, 2 * n_pairs, s2_min=1.0)
                 settle = self._settling()
         return MatchResult(
             T_ref_new=q,
             # eq. (10): measurement noise only, the prior Pq is not in H
-            covariance=hessian_covariance(H, chi2, 2 * pairs, float(q[2]), s2_min=1.0),
+            covariance=hessian_covariance(H, chi2, 2 * n_pairs, float(q[2]), s2_min=1.0),
             converged=converged,
             iterations=k,
-            inliers=pairs,
+            inliers=n_pairs,
             error=rms_m,
             method=self.name,
         )
@@ -229,7 +229,7 @@ def _icnn_normal_equations(
     of pairs; the RMS distance of c_i to a_i's line (to a_i where a_i is on none) [m].
     """
     H, g, H_1, g_1 = np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros(3)
-    chi2, pairs, off2 = 0.0, 0, 0.0
+    chi2, n_pairs, off2 = 0.0, 0, 0.0
     cos_q, sin_q = np.cos(q[2]), np.sin(q[2])
     for i in range(n.shape[0]):
         c_x, c_y, u, v = compound_point(q, cos_q, sin_q, n[i, 0], n[i, 1])  # c_i = q (+) n_i
@@ -265,6 +265,6 @@ def _icnn_normal_equations(
             add_point_pair(H_1, g_1, u, v, G_yy / G_det, -G_xy / G_det, G_xx / G_det, e_x, e_y)
         along = e_x * a[5] + e_y * a[6]
         off2 += e_x * e_x + e_y * e_y - along * along
-        pairs += 1
-    rms_m = np.sqrt(max(off2 / pairs, 0.0)) if pairs else np.inf
-    return symmetrise_upper(H), g, chi2, symmetrise_upper(H_1), g_1, pairs, rms_m
+        n_pairs += 1
+    rms_m = np.sqrt(max(off2 / n_pairs, 0.0)) if n_pairs else np.inf
+    return symmetrise_upper(H), g, chi2, symmetrise_upper(H_1), g_1, n_pairs, rms_m
