@@ -58,18 +58,21 @@ def offline_s(clouds: list[PointCloud]) -> float:
     return time.perf_counter() - t0
 
 
-def _body(k: int, c: PointCloud) -> dict[str, object]:
-    cloud = {"points": _b64(c.points)}
+def _body(k: int, c: PointCloud) -> str:
+    """The JSON of a Scan3DIn, written out: base64 needs no escaping, and json.dumps
+    takes ~13 ms to scan a cloud's 600 kB of it, more than the base64 encoding itself."""
+    cloud = f'"points":"{_b64(c.points)}"'
     if c.timestamps is not None:
-        cloud["timestamps"] = _b64(c.timestamps)
-    return {"seq": k, "stamp": c.stamp, "cloud": cloud}
+        cloud += f',"timestamps":"{_b64(c.timestamps)}"'
+    return f'{{"seq":{k},"stamp":{c.stamp!r},"cloud":{{{cloud}}}}}'
 
 
 def service_s(
     clouds: list[PointCloud], batch: int = 1, binary: bool = False
-) -> tuple[float, float, list[float]]:
+) -> tuple[float, float, float, list[float]]:
     """Wall time of the whole run [s], the session's share of it (the sum of
-    slamd_update_seconds: add_scan alone, as offline) [s] and per-request latencies [s];
+    slamd_update_seconds: add_scan alone, as offline) [s], the client's encoding share
+    of it [s] and per-request latencies (encoding included) [s];
     ``batch`` clouds per request (1: POST .../scans, more: POST .../scans:batch); binary:
     one cloud per request as raw float32 bytes instead of base64 JSON."""
     with tempfile.TemporaryDirectory(prefix="slamd-bench3d-") as tmp:
@@ -81,6 +84,8 @@ def service_s(
                 client.post("/maps/bench/trajectories", json={"robot": "sim"}).raise_for_status()
                 url = "/maps/bench/trajectories/0/scans"
                 latencies = []
+                encode_s = 0.0
+                json_headers = {"content-type": "application/json"}
                 t0 = time.perf_counter()
                 for i in range(0, len(clouds), batch):
                     chunk = clouds[i : i + batch]
@@ -91,19 +96,21 @@ def service_s(
                         if c.timestamps is not None:
                             raw += np.ascontiguousarray(c.timestamps, dtype="<f4").tobytes()
                         query = f"?seq={i}&stamp={c.stamp!r}&timestamps={c.timestamps is not None}"
-                        headers = {"content-type": "application/octet-stream"}
-                        r = client.post(url + query, content=raw, headers=headers)
+                        path, headers = url + query, {"content-type": "application/octet-stream"}
                     elif batch == 1:
-                        r = client.post(url, json=_body(i, chunk[0]))
+                        path, headers, raw = url, json_headers, _body(i, chunk[0]).encode()
                     else:
-                        scans = [_body(i + k, c) for k, c in enumerate(chunk)]
-                        r = client.post(url + ":batch", json={"scans": scans})
+                        scans = ",".join(_body(i + k, c) for k, c in enumerate(chunk))
+                        path, headers = url + ":batch", json_headers
+                        raw = f'{{"scans":[{scans}]}}'.encode()
+                    encode_s += time.perf_counter() - t1
+                    r = client.post(path, content=raw, headers=headers)
                     r.raise_for_status()
                     latencies.append(time.perf_counter() - t1)
                 wall = time.perf_counter() - t0
                 metrics = client.get("/metrics").text
                 (line,) = [m for m in metrics.splitlines() if m.startswith(UPDATE_SUM)]
-                return wall, float(line.split()[-1]), latencies
+                return wall, float(line.split()[-1]), encode_s, latencies
 
 
 def main() -> None:
@@ -131,9 +138,10 @@ def main() -> None:
     second = offline_s(clouds)
     offline = 0.5 * (first + second)
     print(f"offline (Session3D):  {first:.2f} s, {second:.2f} s  (mean {offline:.2f} s)")
-    for what, served, session_s, latencies in runs:
+    for what, served, session_s, encode_s, latencies in runs:
         print(
-            f"service, {what}: {served:.2f} s (session {session_s:.2f} s of it), latency p50 "
+            f"service, {what}: {served:.2f} s (session {session_s:.2f} s, client encoding "
+            f"{encode_s:.2f} s of it), latency p50 "
             f"{1e3 * np.median(latencies):.0f} ms, p99 {1e3 * np.percentile(latencies, 99):.0f} "
             f"ms\n  vs offline runs: ratio {served / offline:.3f} ({served / offline - 1:+.1%});"
             f" in-run: wall / session {served / session_s:.3f} ({served / session_s - 1:+.1%})"

@@ -6,7 +6,6 @@ quaternion is gtsam's (Rot3.Quaternion / toQuaternion), normalised on the way in
 
 from __future__ import annotations
 
-import base64
 from collections.abc import Mapping
 from typing import Any
 
@@ -17,6 +16,7 @@ from pydantic import BaseModel, ConfigDict
 from server.convert import graph_body, matrix
 from server.errors import InvalidField, Loc
 from server.schemas3d import (
+    Float32Base64,
     Graph3D,
     LoopClosure3DInfo,
     Pose3D,
@@ -123,7 +123,8 @@ def binary_scan(raw: bytes, query: Mapping[str, str]) -> dict[str, Any]:
             ("body",), f"{len(raw)} bytes is not a whole number of points ({what} each)"
         )
     n = len(raw) // width
-    cloud = {"points": base64.b64encode(raw[: 12 * n]).decode("ascii")}
+    view = memoryview(raw)
+    cloud = {"points": Float32Base64.of_bytes(view[: 12 * n])}
     if q.timestamps:
-        cloud["timestamps"] = base64.b64encode(raw[12 * n :]).decode("ascii")
+        cloud["timestamps"] = Float32Base64.of_bytes(view[12 * n :])
     return {"seq": q.seq, "stamp": q.stamp, "cloud": cloud}

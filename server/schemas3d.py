@@ -113,6 +113,12 @@ class Float32Base64:
             raise ValueError(f"decodes to {len(raw)} bytes, not a whole number of float32")
         return cls(v, np.frombuffer(raw, dtype="<f4"))
 
+    @classmethod
+    def of_bytes(cls, raw: bytes | memoryview) -> Float32Base64:
+        """The value of raw little-endian float32 bytes (a binary upload): encoded once
+        for the stored text, the values read in place rather than decoded back."""
+        return cls(base64.b64encode(raw).decode("ascii"), np.frombuffer(raw, dtype="<f4"))
+
 
 Float32s = Annotated[
     Float32Base64,

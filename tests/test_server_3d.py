@@ -21,6 +21,7 @@ from PIL import Image
 from server_helpers import client
 
 from server.events import Broadcaster
+from server.schemas3d import Float32Base64
 from server.settings import Settings
 from slam.io.pointcloud import read_pcd, read_ply
 from slam.io.tum import read_tum
@@ -389,3 +390,32 @@ def test_a_binary_body_is_the_same_request_as_the_json_one(served, clouds):
     r = c.post("/maps/flat3/trajectories/0/scans" + query, content=b"\0" * 48, headers=octets)
     assert r.status_code == 422 and "this map is 2D" in r.text
     assert c.delete("/maps/flat3").status_code == 204
+
+
+def test_a_new_binary_cloud_is_stored_as_its_json_form(served, clouds):
+    c, data_dir, replies, *_ = served
+    new_3d_map(c, "octets")
+    query = f"?seq=0&stamp={clouds[0].stamp!r}&timestamps=true"
+    octets = {"content-type": "application/octet-stream"}
+    r = c.post(
+        "/maps/octets/trajectories/0/scans" + query, content=_binary(clouds[0]), headers=octets
+    )
+    assert r.status_code == 201 and r.json() == replies[0]  # the same first cloud, same map
+    r = c.post("/maps/octets/trajectories/0/scans", json=cloud_body(0, clouds[0]))
+    assert r.status_code == 200 and r.json() == replies[0]  # the JSON form is a retry of it
+    with sqlite3.connect(data_dir / "slamd.sqlite3") as db:
+        stored = db.execute(
+            "SELECT m.name, e.request FROM events e JOIN maps m ON m.id = e.map_id "
+            "WHERE e.kind = 'scan' AND e.scan_seq = 0 AND m.name IN ('city', 'octets')"
+        ).fetchall()
+    assert len(stored) == 2 and stored[0][1] == stored[1][1]
+    assert c.delete("/maps/octets").status_code == 204
+
+
+def test_float32_base64_of_raw_bytes_is_the_parsed_text():
+    raw = np.random.default_rng(4).normal(size=(7, 3)).astype("<f4").tobytes()
+    direct = Float32Base64.of_bytes(memoryview(raw)[12:])
+    parsed = Float32Base64.parse(base64.b64encode(raw[12:]).decode())
+    assert direct.text == parsed.text
+    np.testing.assert_array_equal(direct.values, parsed.values)
+    np.testing.assert_array_equal(direct.values, np.frombuffer(raw, "<f4")[3:])
