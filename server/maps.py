@@ -50,7 +50,7 @@ T = TypeVar("T")
 
 @dataclass(frozen=True)
 class ScanOutcome:
-    reply: BaseModel  # ScanReply (2D) or Scan3DReply (3D)
+    reply_json: str  # a ScanReply (2D) or Scan3DReply (3D): the text that was stored
     created: bool  # False: a retry of an accepted scan
 
 
@@ -241,14 +241,13 @@ class LiveMap:
         out: list[ScanOutcome] = []
         for k, item in enumerate(plan):
             if isinstance(item, NewScan):
-                reply = by_index[k].reply
+                reply = by_index[k].row.reply
                 assert reply is not None
                 out.append(ScanOutcome(reply, True))
             elif item.in_batch is not None:  # a repeat of a scan new in this very batch
-                out.append(ScanOutcome(out[item.in_batch].reply, False))
+                out.append(ScanOutcome(out[item.in_batch].reply_json, False))
             else:
-                stored = self._store.scan_reply(self.row.id, tid, item.seq)
-                out.append(ScanOutcome(self.state.parse_reply(stored), False))
+                out.append(ScanOutcome(self._store.scan_reply(self.row.id, tid, item.seq), False))
         return out
 
     def _event_data(self, nodes: int, loops: int) -> dict[str, object]:

@@ -143,7 +143,6 @@ PlannedScan = NewScan[Any, Any] | RepeatedScan
 @dataclass(frozen=True)
 class AppliedScan:
     index: int  # in the batch
-    reply: BaseModel | None  # None when replayed with the stored reply
     update: Update
     update_s: float
     match_s: list[float]
@@ -188,10 +187,6 @@ class MapState(ABC, Generic[B, S, U]):
     @abstractmethod
     def parse_scans(self, data: object, batch: bool) -> list[B]:
         """The scan request, one scan or ``{scans: [...]}`` (422 naming the field)."""
-
-    @abstractmethod
-    def parse_reply(self, text: str) -> BaseModel:
-        """A stored reply (for a retry)."""
 
     @abstractmethod
     def _start(self, body: Any) -> int:
@@ -373,7 +368,7 @@ class MapState(ABC, Generic[B, S, U]):
                 self.node_trajectory[update.node_id] = tid
             reply_json = stored if stored is not None else _json(reply)
             row = self._row(SCAN, tid, item.seq, item.request, reply_json, now)
-            out.append(AppliedScan(k, reply, update, update_s, self.take_match_durations(), row))
+            out.append(AppliedScan(k, update, update_s, self.take_match_durations(), row))
         return out
 
     # ------------------------------------------------------------------- replay

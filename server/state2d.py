@@ -44,9 +44,6 @@ class MapState2D(MapState[ScanIn, LaserScan, ScanUpdate]):
     def parse_scans(self, data: object, batch: bool) -> list[ScanIn]:
         return validate(ScanBatch, data).scans if batch else [validate(ScanIn, data)]
 
-    def parse_reply(self, text: str) -> ScanReply:
-        return ScanReply.model_validate_json(text)
-
     def _start(self, body: TrajectoryCreate) -> int:
         p, P = body.initial_pose, body.initial_covariance
         return self.session.start_trajectory(

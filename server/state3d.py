@@ -60,9 +60,6 @@ class MapState3D(MapState[Scan3DIn, PointCloud, LidarUpdate]):
     def parse_scans(self, data: object, batch: bool) -> list[Scan3DIn]:
         return validate(Scan3DBatch, data).scans if batch else [validate(Scan3DIn, data)]
 
-    def parse_reply(self, text: str) -> Scan3DReply:
-        return Scan3DReply.model_validate_json(text)
-
     def _start(self, body: TrajectoryCreate3D) -> int:
         p, P = body.initial_pose, body.initial_covariance
         return self.session.start_trajectory(

@@ -9,7 +9,6 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Request, Response
-from pydantic import BaseModel
 
 from server import convert3d
 from server.deps import MapDep, TrajectoryId
@@ -48,8 +47,8 @@ _RETRY: Responses = {
     openapi_extra=json_body(ScanIn, Scan3DIn, binary=convert3d.BINARY_MEDIA_TYPE),
 )
 def add_scan(
-    live: MapDep, trajectory_id: TrajectoryId, body: AnyBody, request: Request, response: Response
-) -> BaseModel:
+    live: MapDep, trajectory_id: TrajectoryId, body: AnyBody, request: Request
+) -> Response:
     """Match the scan, update the graph, search loops; committed before the reply.
 
     A 2D map takes a ScanIn (laser ranges), a 3D map a Scan3DIn (a base64 point cloud) or
@@ -62,9 +61,8 @@ def add_scan(
             raise InvalidField(("body",), "a binary body is a 3D point cloud; this map is 2D")
         body = convert3d.binary_scan(body, request.query_params)
     (outcome,) = live.add_scans(trajectory_id, body)
-    if not outcome.created:
-        response.status_code = 200
-    return outcome.reply
+    # the reply as stored: a retry gets the same bytes, and nothing is validated twice
+    return _json(outcome.reply_json, outcome.created)
 
 
 @router.post(
@@ -74,11 +72,13 @@ def add_scan(
     responses=_ALL_RETRIES | _ERRORS,
     openapi_extra=json_body(ScanBatch, Scan3DBatch),
 )
-def add_scans_batch(
-    live: MapDep, trajectory_id: TrajectoryId, body: AnyBody, response: Response
-) -> dict[str, list[BaseModel]]:
+def add_scans_batch(live: MapDep, trajectory_id: TrajectoryId, body: AnyBody) -> Response:
     """Many scans in order, accepted all or none; one commit for the batch."""
     outcomes = live.add_scans(trajectory_id, body, batch=True)
-    if not any(o.created for o in outcomes):
-        response.status_code = 200
-    return {"replies": [o.reply for o in outcomes]}
+    replies = ",".join(o.reply_json for o in outcomes)
+    return _json(f'{{"replies":[{replies}]}}', any(o.created for o in outcomes))
+
+
+def _json(text: str, created: bool) -> Response:
+    """201 for a request that created anything, 200 for a pure retry."""
+    return Response(text, status_code=201 if created else 200, media_type="application/json")
