@@ -413,11 +413,6 @@ class PoseGraphBase:
         key = X(self._check_committed(node_id))
         return np.asarray(self._isam.marginalCovariance(key), dtype=np.float64)
 
-    def joint_covariance(self, i: int, j: int) -> Array:
-        """Joint marginal covariance (2 DOF, 2 DOF) of (x_i, x_j), blocks in that order."""
-        ki, kj = X(self._check_committed(i)), X(self._check_committed(j))
-        return self._pair_block(self._isam.jointMarginalCovariance([ki, kj]), ki, kj)
-
     def _pair_block(self, jm: Any, ki: int, kj: int) -> Array:
         """The (x_i, x_j) blocks of a joint marginal over these keys and maybe others."""
         d = self.DOF

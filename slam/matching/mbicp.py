@@ -49,6 +49,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from slam.covariance import (
+    add_point_pair,
     hessian_covariance,
     normal_equations_point,
     solve_step,
@@ -113,17 +114,11 @@ def metric_normal_equations(r: FloatArray, c: FloatArray, L_m: float) -> tuple[A
         k = 1.0 / np.sqrt(m_x * m_x + m_y * m_y + L_m * L_m)
         S[0], S[1], S[2] = m_x * k, m_y * k, (u * m_x + v * m_y) * k  # s / sqrt(K)
         t = (m_x * e_x + m_y * e_y) * k
-        H[0, 2] += u
-        H[1, 2] += v
-        H[2, 2] += u * u + v * v
-        g[0] += e_x
-        g[1] += e_y
-        g[2] += u * e_x + v * e_y
+        add_point_pair(H, g, u, v, 1.0, 0.0, 1.0, e_x, e_y)  # J^T J and J^T e
         for a in range(3):
             St[a] += S[a] * t
             for b in range(a, 3):
                 SS[a, b] += S[a] * S[b]
-    H[0, 0] = H[1, 1] = r.shape[0]
     return symmetrise_upper(H) - symmetrise_upper(SS), g - St
 
 
