@@ -66,11 +66,6 @@ class MapState3D(MapState[Scan3DIn, PointCloud, LidarUpdate]):
             None if p is None else convert3d.matrix4(p), None if P is None else np.array(P)
         )
 
-    def canonical(self, body: Scan3DIn) -> str:
-        """pydantic's JSON (fields in model order, defaults filled in): as canonical as
-        sorted keys for one model, and ~3x faster on a cloud's megabyte of base64."""
-        return body.model_dump_json()
-
     def plan_scans(
         self, tid: int, scans: Sequence[Scan3DIn], loc: Loc = ("body",), batch: bool = False
     ) -> list[PlannedScan]:

@@ -202,6 +202,7 @@ class PoseGraphBase:
         self._estimate: gtsam.Values | None = None
         self._pose_ids: np.ndarray | None = None
         self._pose_array: Array | None = None
+        self._marginals: dict[int, Array] = {}
 
     # ---------------------------------------------------------------- building
 
@@ -409,9 +410,15 @@ class PoseGraphBase:
         return self._pose_ids, self._pose_array
 
     def marginal_covariance(self, node_id: int) -> Array:
-        """Marginal covariance (DOF, DOF) of node ``node_id`` in GTSAM local coordinates."""
-        key = X(self._check_committed(node_id))
-        return np.asarray(self._isam.marginalCovariance(key), dtype=np.float64)
+        """Marginal covariance (DOF, DOF) of node ``node_id`` in GTSAM local coordinates;
+        read-only, kept until the next update (the scans folded into a keyframe ask again)."""
+        node = self._check_committed(node_id)
+        P = self._marginals.get(node)
+        if P is None:
+            P = np.asarray(self._isam.marginalCovariance(X(node)), dtype=np.float64)
+            P.setflags(write=False)
+            self._marginals[node] = P
+        return P
 
     def _pair_block(self, jm: Any, ki: int, kj: int) -> Array:
         """The (x_i, x_j) blocks of a joint marginal over these keys and maybe others."""
@@ -546,6 +553,7 @@ class PoseGraphBase:
 
     def _invalidate(self) -> None:
         self._estimate = None
+        self._marginals.clear()
         self._pose_array = None
         self._pose_ids = None
 
