@@ -76,7 +76,7 @@ def pose(T: Array) -> Pose2D:
 def matrix(P: Array) -> list[list[float]] | None:
     """A 3x3 as nested lists, or None where any entry is not finite."""
     P = np.asarray(P, dtype=np.float64)
-    return P.tolist() if np.all(np.isfinite(P)) else None  # type: ignore[no-any-return]
+    return P.tolist() if np.all(np.isfinite(P)) else None
 
 
 def scan_covariance(session: Session, update: ScanUpdate) -> Array | None:
