@@ -24,7 +24,6 @@ import threading
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 from tqdm import tqdm
 
@@ -79,14 +78,12 @@ def mark(ok: bool) -> str:
     return "meets" if ok else "MISSES"
 
 
-def client_for(url: str) -> httpx.Client:
-    return httpx.Client(base_url=url, timeout=httpx.Timeout(120.0, connect=5.0))
+def api_for(url: str) -> ServiceClient:
+    return ServiceClient(url, timeout_s=120.0)
 
 
-def fetch_tum(client: httpx.Client, map_name: str, out: Path) -> Path:
-    response = client.get(f"/maps/{map_name}/trajectories/0/poses.tum")
-    response.raise_for_status()
-    out.write_text(response.text)
+def fetch_tum(api: ServiceClient, map_name: str, out: Path) -> Path:
+    out.write_text(api.call("GET", f"/maps/{map_name}/trajectories/0/poses.tum")[0].text)
     return out
 
 
@@ -100,12 +97,12 @@ def replay_with_bar(
     url: str, records: list[LaserRecord], map_name: str, robot: str, batch: int = 1
 ) -> ReplayResult:
     with (
-        client_for(url) as client,
+        api_for(url) as api,
         tqdm(total=len(records), unit="scan", desc=map_name, file=sys.stderr, leave=False) as bar,
     ):
         return replay(
             records,
-            ServiceClient(client),
+            api,
             map_name,
             robot,
             rate=None,
@@ -119,12 +116,12 @@ def replay_with_bar(
 
 def part_one(url: str, records: list[LaserRecord], batch: int, out: Path) -> None:
     result = replay_with_bar(url, records, "intel", "intel")
-    with client_for(url) as client:
-        raw = fetch_tum(client, "intel", out / "intel-http-raw.tum")
+    with api_for(url) as api:
+        raw = fetch_tum(api, "intel", out / "intel-http-raw.tum")
         t0 = time.perf_counter()
-        client.post("/maps/intel/optimize").raise_for_status()
+        api.call("POST", "/maps/intel/optimize", idempotent=False)  # a re-send optimizes again
         optimize_s = time.perf_counter() - t0
-        http = fetch_tum(client, "intel", out / "intel-http.tum")
+        http = fetch_tum(api, "intel", out / "intel-http.tum")
 
     t0 = time.perf_counter()
     session, summary = run_records(records, SlamConfig())
@@ -223,14 +220,14 @@ def part_two(url: str, logs: dict[str, list[LaserRecord]]) -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|")
     ok = True
-    with client_for(url) as client:
+    with api_for(url) as api:
         for name, records in logs.items():
             if name in errors:
                 ok = False
                 print(f"| {name} | {len(records)} | FAILED: {errors[name]} | | | | | | |")
                 continue
             r = results[name]
-            info = client.get(f"/maps/multi-{name}").json()
+            info = api.call("GET", f"/maps/multi-{name}")[0].json()
             lost = len(records) - info["scans"]
             good = r.finished and lost == 0 and r.server_scans == len(records)
             ok &= good

@@ -17,14 +17,16 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import select
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
+from http.client import HTTPConnection, HTTPException, HTTPSConnection
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
-import httpx
 import numpy as np
 
 from slam.io.carmen import LaserRecord
@@ -142,17 +144,56 @@ def _encode(body: object) -> bytes:
 # ---------------------------------------------------------------------- HTTP with retries
 
 
-class ServiceClient:
-    """httpx.Client calls with retry of timeouts, connection errors and 5xx.
+@dataclass(frozen=True)
+class Reply:
+    """One HTTP reply: its status and its body."""
 
-    retries: attempts after the first; the wait doubles from backoff_s up to 2 s.
+    status_code: int
+    content: bytes = field(repr=False)
+
+    @property
+    def text(self) -> str:
+        return self.content.decode(errors="replace")
+
+    def json(self) -> Any:
+        return json.loads(self.content)
+
+
+class ServiceClient:
+    """HTTP calls on one keep-alive connection (stdlib http.client), with retry of
+    timeouts, connection errors and 5xx.
+
+    base_url: http:// or https://, optionally with a path prefix; timeout_s: per request
+    (the socket timeout; connecting waits at most 5 s); retries: attempts after the first;
+    the wait doubles from backoff_s up to 2 s. A connection that failed is closed and a
+    new one opened for the next attempt. Not thread-safe: one client per thread.
     """
 
-    def __init__(self, client: httpx.Client, retries: int = 10, backoff_s: float = 0.05) -> None:
-        self.client = client
+    def __init__(
+        self, base_url: str, timeout_s: float = 30.0, retries: int = 10, backoff_s: float = 0.05
+    ) -> None:
+        url = urlsplit(base_url)
+        if url.scheme not in ("http", "https") or not url.hostname:
+            raise ValueError("expected an http:// or https:// URL with a host")
+        self._connection_type = HTTPSConnection if url.scheme == "https" else HTTPConnection
+        self._host, self._port = url.hostname, url.port  # the port is checked here
+        self._prefix = url.path.rstrip("/")
+        self.timeout_s = timeout_s
         self.retries = retries
         self.backoff_s = backoff_s
         self.retried = 0
+        self._connection: HTTPConnection | None = None
+
+    def __enter__(self) -> ServiceClient:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._connection is not None:
+            self._connection.close()
+            self._connection = None
 
     def call(
         self,
@@ -162,51 +203,73 @@ class ServiceClient:
         *,
         ok: Sequence[int] = (200, 201),
         idempotent: bool = True,
-    ) -> tuple[httpx.Response, float]:
+    ) -> tuple[Reply, float]:
         """Send until a status in ok (or a non-retryable one) arrives; returns it and its latency.
 
         A non-idempotent call is retried only when the request never left (connect errors)
         or the service said 503, so it cannot take effect twice.
         """
         content = None if body is None else _encode(body)
-        headers = {"content-type": "application/json"} if content is not None else None
+        headers = {"Content-Type": "application/json"} if content is not None else {}
         last_error = "no attempt"
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retried += 1
                 time.sleep(min(self.backoff_s * 2 ** (attempt - 1), 2.0))
-            t0 = time.perf_counter()
             try:
-                response = self.client.request(method, path, content=content, headers=headers)
-            except (httpx.ConnectError, httpx.ConnectTimeout) as exc:
+                connection = self._connected()
+            except OSError as exc:
                 last_error = f"{type(exc).__name__}: {exc}"
                 continue
-            except httpx.TransportError as exc:
+            t0 = time.perf_counter()
+            try:
+                connection.request(method, self._prefix + path, content, headers)
+                response = connection.getresponse()
+                reply = Reply(response.status, response.read())
+            except (OSError, HTTPException) as exc:
+                # timeout, reset, RemoteDisconnected, BrokenPipe: the request may have arrived
+                self.close()
                 last_error = f"{type(exc).__name__}: {exc}"
                 if idempotent:
                     continue
                 raise ReplayError(f"{method} {path}: {last_error}") from exc
             latency = time.perf_counter() - t0
-            if response.status_code in ok:
-                return response, latency
-            retry = response.status_code in RETRY_STATUS and (
-                idempotent or response.status_code == 503
-            )
+            if reply.status_code in ok:
+                return reply, latency
+            retry = reply.status_code in RETRY_STATUS and (idempotent or reply.status_code == 503)
             if not retry:
-                raise ReplayError(
-                    f"{method} {path}: HTTP {response.status_code}: {_detail(response)}"
-                )
-            last_error = f"HTTP {response.status_code}: {_detail(response)}"
+                raise ReplayError(f"{method} {path}: HTTP {reply.status_code}: {_detail(reply)}")
+            last_error = f"HTTP {reply.status_code}: {_detail(reply)}"
         raise ReplayError(
             f"{method} {path}: gave up after {self.retries + 1} attempts ({last_error})"
         )
 
+    def _connected(self) -> HTTPConnection:
+        """The open connection, or a new one when there is none or the service closed it."""
+        c = self._connection
+        # a readable idle socket means the service closed it (keep-alive timeout, or a
+        # "Connection: close" reply closed it already); sending on it could fail after
+        # the request left, which a non-idempotent call must not risk
+        if c is not None and (c.sock is None or select.select([c.sock], [], [], 0)[0]):
+            self.close()
+            c = None
+        if c is None:
+            c = self._connection_type(self._host, self._port, timeout=min(self.timeout_s, 5.0))
+            try:
+                c.connect()
+            except OSError:
+                c.close()  # a TLS handshake that failed leaves its TCP socket open
+                raise
+            c.sock.settimeout(self.timeout_s)
+            self._connection = c
+        return c
 
-def _detail(response: httpx.Response) -> str:
+
+def _detail(reply: Reply) -> str:
     try:
-        return str(response.json().get("detail", response.text))
+        return str(reply.json().get("detail", reply.text))
     except (ValueError, AttributeError):
-        return response.text[:500]
+        return reply.text[:500]
 
 
 # ---------------------------------------------------------------------- the replay
@@ -387,21 +450,25 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if not args.fast and not args.rate > 0:
         print("slamd replay: error: --rate must be > 0", file=sys.stderr)
         return 2
+    try:
+        api = ServiceClient(args.url, timeout_s=args.timeout, retries=args.retries)
+    except ValueError as exc:
+        print(f"slamd replay: error: --url {args.url!r}: {exc}", file=sys.stderr)
+        return 2
     records = read_carmen(args.log, range_max_m=args.range_max)
     if args.limit is not None:
         records = records[: args.limit]
     if not records:
         print(f"slamd replay: error: {args.log}: no laser messages", file=sys.stderr)
         return 1
-    timeout = httpx.Timeout(args.timeout, connect=min(args.timeout, 5.0))
     try:
         with (
-            httpx.Client(base_url=args.url, timeout=timeout) as client,
+            api,
             tqdm(total=len(records), unit="scan", disable=args.quiet, file=sys.stderr) as bar,
         ):
             result = replay(
                 records,
-                ServiceClient(client, retries=args.retries),
+                api,
                 args.map_name,
                 args.robot or _robot_name(args.log),
                 rate=None if args.fast else args.rate,

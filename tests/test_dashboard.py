@@ -54,8 +54,8 @@ def records():
 def service(tmp_path_factory, records):
     root = tmp_path_factory.mktemp("dashboard")
     with running_server(root / "data", root / "server.log") as url:
-        with httpx.Client(base_url=url, timeout=30.0) as client:
-            replay(records[:FIRST_SCANS], ServiceClient(client), MAP, "r1", rate=None)
+        with ServiceClient(url) as api:
+            replay(records[:FIRST_SCANS], api, MAP, "r1", rate=None)
         yield url
 
 
@@ -178,9 +178,9 @@ def test_follows_a_second_robot_live(service, page, records):
     assert page.text_content("#status") == "live"  # the event stream is open
     renders = int(page.evaluate("document.body.dataset.renders"))
     events = int(page.evaluate("window.slamd.state.eventsSeen"))
-    with httpx.Client(base_url=service, timeout=30.0) as client:
+    with ServiceClient(service) as api:
         chunk = records[FIRST_SCANS : FIRST_SCANS + LIVE_SCANS]
-        replay(chunk, ServiceClient(client), MAP, "r2", rate=None)
+        replay(chunk, api, MAP, "r2", rate=None)
     total = FIRST_SCANS + LIVE_SCANS
     # the new scans' events reach the page on the stream, well inside its 15 s safety poll
     page.wait_for_function(

@@ -10,9 +10,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import socket
+import socketserver
 import subprocess
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
+from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
@@ -38,9 +44,74 @@ def service(tmp_path_factory: pytest.TempPathFactory):
         yield url
 
 
-def api_for(url: str, transport: httpx.BaseTransport | None = None, retries: int = 10):
-    client = httpx.Client(base_url=url, timeout=30.0, transport=transport)
-    return client, ServiceClient(client, retries=retries, backoff_s=0.01)
+def api_for(url: str, retries: int = 10) -> ServiceClient:
+    return ServiceClient(url, retries=retries, backoff_s=0.01)
+
+
+Fault = Callable[[str, str, bytes], str | None]
+
+
+class LossyProxy(socketserver.ThreadingTCPServer):
+    """A loopback proxy in front of the service that loses requests or replies on purpose.
+
+    It reads each HTTP request (head and Content-Length body) and asks
+    fault(method, path, body): None forwards it and the reply; "drop" closes the client's
+    connection without forwarding it (the server never sees it); "lose reply" forwards it,
+    reads the server's reply and closes the client's connection without sending it.
+    connections: client connections accepted.
+    """
+
+    def __init__(self, upstream: str, fault: Fault) -> None:
+        super().__init__(("127.0.0.1", 0), _ProxyHandler)
+        u = urlsplit(upstream)
+        self.upstream = (u.hostname, u.port)
+        self.fault = fault
+        self.url = f"http://127.0.0.1:{self.server_address[1]}"
+        self.connections = 0
+
+    def __enter__(self) -> LossyProxy:
+        threading.Thread(target=self.serve_forever).start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.shutdown()
+        self.server_close()  # joins the connection threads
+
+
+class _ProxyHandler(socketserver.StreamRequestHandler):
+    server: LossyProxy
+    timeout = 30.0
+
+    def handle(self) -> None:
+        self.server.connections += 1
+        with socket.create_connection(self.server.upstream, timeout=30.0) as upstream:
+            replies = upstream.makefile("rb")
+            while (request := _read_message(self.rfile)) is not None:
+                method, path, _ = request[0].split(b" ", 2)
+                fault = self.server.fault(method.decode(), path.decode(), request[1])
+                if fault == "drop":
+                    return
+                upstream.sendall(b"".join(request))
+                reply = _read_message(replies)
+                if reply is None or fault == "lose reply":
+                    return
+                self.wfile.write(b"".join(reply))
+
+
+def _read_message(stream: BinaryIO) -> tuple[bytes, bytes] | None:
+    """One HTTP message's head and Content-Length body; None at the end of the stream."""
+    head = b""
+    while not head.endswith(b"\r\n\r\n"):
+        line = stream.readline()
+        if not line:
+            return None
+        head += line
+    length = 0
+    for line in head.split(b"\r\n"):
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            length = int(value)
+    return head, stream.read(length)
 
 
 # -------------------------------------------------------------------------- bodies
@@ -104,8 +175,7 @@ def test_cli_replays_the_slice(service):
 
 
 def test_batches_reuse_an_existing_map(service, records):
-    client, api = api_for(service)
-    with client:
+    with api_for(service) as api:
         replay(records[:120], api, "slice-batch", "r1", rate=None, batch=1)
         result = replay(records[120:200], api, "slice-batch", "r2", rate=None, batch=25)
     assert result.trajectory_id == 1  # the 409 on create reused the map
@@ -116,12 +186,11 @@ def test_batches_reuse_an_existing_map(service, records):
 
 
 def test_rate_keeps_the_log_timing(service, records):
-    client, api = api_for(service)
     rate = 5.0
     chunk = records[:20]
     done_at: list[float] = []
     t0 = time.perf_counter()
-    with client:
+    with api_for(service) as api:
         result = replay(
             chunk,
             api,
@@ -138,55 +207,62 @@ def test_rate_keeps_the_log_timing(service, records):
     assert rate / 2 < result.real_time_factor <= rate
 
 
-class FlakyTransport(httpx.BaseTransport):
-    """Fails scan requests on purpose: every 5th is refused before it reaches the server
-    (ConnectError), every 7th reaches the server but its reply is lost (ReadTimeout)."""
+class ScanFaults:
+    """Every 5th scan (seq % 5 == 4) is dropped before it reaches the server, every 7th
+    (seq % 7 == 6) reaches it but its reply is lost; each only the first time."""
 
     def __init__(self) -> None:
-        self.inner = httpx.HTTPTransport()
-        self.calls = 0
-        self.refused = 0
-        self.lost_replies = 0
+        self.refused = self.lost_replies = 0
         self.failed_before: set[int] = set()
 
-    def handle_request(self, request: httpx.Request) -> httpx.Response:
-        if not request.url.path.endswith("/scans"):
-            return self.inner.handle_request(request)
-        self.calls += 1
-        seq = json.loads(request.content)["seq"]
-        if seq not in self.failed_before and seq % 5 == 4:
+    def __call__(self, method: str, path: str, body: bytes) -> str | None:
+        if (method, path.rpartition("/")[2]) != ("POST", "scans"):
+            return None
+        seq = json.loads(body)["seq"]
+        if seq in self.failed_before:
+            return None
+        if seq % 5 == 4:
             self.failed_before.add(seq)
             self.refused += 1
-            raise httpx.ConnectError("refused on purpose", request=request)
-        response = self.inner.handle_request(request)
-        if seq not in self.failed_before and seq % 7 == 6:
+            return "drop"
+        if seq % 7 == 6:
             self.failed_before.add(seq)
             self.lost_replies += 1
-            response.read()
-            response.close()
-            raise httpx.ReadTimeout("reply lost on purpose", request=request)
-        return response
+            return "lose reply"
+        return None
 
 
 def test_retries_resend_the_same_seq_and_add_nothing_twice(service, records):
-    flaky = FlakyTransport()
-    client, api = api_for(service, transport=flaky)
+    faults = ScanFaults()
     n = 60
-    with client:
+    with LossyProxy(service, faults) as proxy, api_for(proxy.url) as api:
         result = replay(records[:n], api, "slice-flaky", "r1", rate=None)
-    assert flaky.refused == 12 and flaky.lost_replies > 0
-    assert result.retries == flaky.refused + flaky.lost_replies
+    assert faults.refused == 12 and faults.lost_replies > 0
+    assert result.retries == faults.refused + faults.lost_replies
+    # one keep-alive connection, and a new one after each failure
+    assert proxy.connections == 1 + result.retries
     # a lost reply's scan was stored; its re-send is answered as a duplicate (200)
-    assert result.duplicates == flaky.lost_replies
+    assert result.duplicates == faults.lost_replies
     assert (result.scans, result.server_scans) == (n, n)
     poses = httpx.get(f"{service}/maps/slice-flaky/poses").json()["trajectories"][0]
     assert len(poses["stamps"]) == n
     assert poses["stamps"] == [r.scan.stamp for r in records[:n]]
 
 
+def test_a_non_idempotent_call_is_not_resent_after_it_left(service, records):
+    def lose_the_new_trajectory(method: str, path: str, _body: bytes) -> str | None:
+        return "lose reply" if (method, path) == ("POST", "/maps/slice-once/trajectories") else None
+
+    with LossyProxy(service, lose_the_new_trajectory) as proxy, api_for(proxy.url) as api:
+        with pytest.raises(ReplayError, match="^POST /maps/slice-once/trajectories: Remote"):
+            replay(records[:5], api, "slice-once", "r1", rate=None)
+        assert api.retried == 0
+    info = httpx.get(f"{service}/maps/slice-once").json()
+    assert (info["trajectories"], info["scans"]) == (1, 0)
+
+
 def test_summary_percentiles(service, records):
-    client, api = api_for(service)
-    with client:
+    with api_for(service) as api:
         result = replay(records[:40], api, "slice-summary", "r1", rate=None, batch=4)
     d = result.to_dict()
     assert d["requests"] == 10
@@ -196,8 +272,8 @@ def test_summary_percentiles(service, records):
 
 
 def test_unreachable_service_gives_up_with_a_message(records):
-    client, api = api_for(f"http://127.0.0.1:{_closed_port()}", retries=2)
-    with client, pytest.raises(ReplayError, match="gave up after 3 attempts"):
+    api = api_for(f"http://127.0.0.1:{_closed_port()}", retries=2)
+    with api, pytest.raises(ReplayError, match="gave up after 3 attempts"):
         replay(records[:5], api, "m", "r1", rate=None)
 
 
