@@ -29,10 +29,10 @@ costly step, so the session can spread it over the scans that follow its keyfram
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Generator
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import TYPE_CHECKING, TypeVar, cast
+from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
@@ -44,6 +44,7 @@ from slam.geometry import Array, between, rotation, to_gtsam
 from slam.matching.correlative import CorrelativeMatcher
 from slam.pose_graph import DEFAULT_LOOP_KERNEL, KernelKind, PoseGraph2D, RobustKernel
 from slam.scan import Points2D
+from slam.stepwise import Steps, run_steps
 
 if TYPE_CHECKING:
     from slam.matching.base import Matcher, MatchResult
@@ -120,18 +121,7 @@ class LoopReport:
     checks: tuple[LoopCheck, ...] = ()
 
 
-LoopSteps = Generator[None, None, LoopReport]
-
-R = TypeVar("R")
-
-
-def run_steps(steps: Generator[None, None, R]) -> R:
-    """Run a stepwise search to its end; its return value."""
-    while True:
-        try:
-            next(steps)
-        except StopIteration as done:
-            return cast(R, done.value)
+LoopSteps = Steps[LoopReport]
 
 
 class _StepwiseSearch:
@@ -312,7 +302,7 @@ class LoopClosureSearch(_StepwiseSearch):
 
     def _candidate_steps(
         self, graph: PoseGraph2D, node: int, eligible: Eligible | None
-    ) -> Generator[None, None, list[Candidate]]:
+    ) -> Steps[list[Candidate]]:
         """``candidates``, yielding after each batch of gate checks (one joint marginal
         for the nearest nodes still to check, as many as candidates are still wanted).
 
@@ -355,6 +345,7 @@ class LoopClosureSearch(_StepwiseSearch):
         if eligible is not None:
             queue = [i for i in queue if eligible(i)]
         queue = queue[: self.max_gate_checks]
+        yield  # the estimate and the new node's marginal, after an update: a few ms
         out: list[Candidate] = []
         while queue and len(out) < self.max_candidates:
             # one joint marginal for as many nodes as candidates are still wanted
@@ -375,9 +366,9 @@ class LoopClosureSearch(_StepwiseSearch):
         new_points: Points2D,
         matcher: Matcher,
         eligible: Eligible | None,
-    ) -> Generator[None, None, list[LoopCheck]]:
+    ) -> Steps[list[LoopCheck]]:
         """Correlative search against the nearest eligible nodes, by Euclidean distance;
-        yields after each candidate."""
+        yields after each candidate and within its search (CorrelativeMatcher.match_steps)."""
         g = self.global_search
         assert g is not None
         ids, poses = graph.pose_array()
@@ -401,7 +392,9 @@ class LoopClosureSearch(_StepwiseSearch):
             chosen.append(i)
             T_guess = between(poses[r], poses[row])
             P_guess = np.diag([g.linear_window_m**2, g.linear_window_m**2, g.angular_window_rad**2])
-            result = correlative.match(reference_points(i), new_points, T_guess, P_guess)
+            result = yield from correlative.match_steps(
+                reference_points(i), new_points, T_guess, P_guess
+            )
             checks.append(self._verify(i, node, T_guess, P_guess, float("nan"), result, gate=False))
             yield
         return checks

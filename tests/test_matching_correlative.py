@@ -51,3 +51,32 @@ def test_a_different_place_scores_too_low():
     reference = simulate_scan(room, T_REF, rng).to_points()
     new = simulate_scan(corridor_world(), np.zeros(3), rng).to_points()
     assert not correlative().match(reference, new, np.zeros(3), np.eye(3)).converged
+
+
+def test_match_steps_yield_the_same_steps_with_kept_fields_and_give_match():
+    """The loop search spreads a match over scans by its yields: their number must not
+    depend on whether the reference's fields were kept (a replay would differ)."""
+    rng = np.random.default_rng(4)
+    world = room_world()
+    reference = simulate_scan(world, T_REF, rng).to_points()
+    new = simulate_scan(world, T_NEW, rng).to_points()
+    guess = between(T_REF, T_NEW) + np.array([1.0, -0.8, 0.1])
+    P = np.diag([1.0, 1.0, 0.1])
+    matcher = correlative()
+    counts, results = [], []
+    for _ in range(2):  # fields built, then kept
+        steps = matcher.match_steps(reference, new, guess, P)
+        n = 0
+        while True:
+            try:
+                next(steps)
+                n += 1
+            except StopIteration as done:
+                results.append(done.value)
+                break
+        counts.append(n)
+    assert counts == [2, 2]
+    direct = matcher.match(reference, new, guess, P)
+    for r in results:
+        assert r.converged == direct.converged
+        np.testing.assert_array_equal(r.T_ref_new, direct.T_ref_new)

@@ -26,6 +26,7 @@ from scipy.ndimage import distance_transform_edt, maximum_filter
 from slam.geometry import Array, rotation
 from slam.matching.base import Matcher, MatchResult
 from slam.scan import Points2D
+from slam.stepwise import Steps, run_steps
 
 
 @dataclass(frozen=True)
@@ -83,11 +84,19 @@ class CorrelativeMatcher:
     def match(
         self, reference: Points2D, new: Points2D, T_init: Array, P_init: Array
     ) -> MatchResult:
+        return run_steps(self.match_steps(reference, new, T_init, P_init))
+
+    def match_steps(
+        self, reference: Points2D, new: Points2D, T_init: Array, P_init: Array
+    ) -> Steps[MatchResult]:
+        """``match``, yielding after the likelihood fields and after the coarse search
+        (each a few ms), so a loop-closure search can spread it over several scans."""
         T_init = np.asarray(T_init, dtype=np.float64)
         if len(reference) < 3 or len(new) < 3:
             return MatchResult(T_init, P_init, False, 0, 0, float("inf"), self.name)
         xy = new.xy[:: max(1, len(new) // self.max_points)]
         fine, coarse = self._fields(reference)
+        yield  # always, kept fields or not: the steps must not depend on a cache
         r = float(np.percentile(np.hypot(xy[:, 0], xy[:, 1]), 95))
         # the coarse cells are 4x larger: half the points tell them apart as well
         hyps = self._search(
@@ -98,6 +107,7 @@ class CorrelativeMatcher:
             self.angular_window_rad,
             _angular_step(coarse.resolution_m, r),
         )
+        yield
         step = _angular_step(fine.resolution_m, r)
         best: list[tuple[float, Array, float]] = []
         for _, T, _ in hyps[:3]:
