@@ -7,7 +7,7 @@ matrix; its tangent vectors and covariances use GTSAM's Pose3 order (rotation fi
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, overload
 
 import gtsam
 import numpy as np
@@ -18,8 +18,15 @@ from slam.errors import DataFormatError
 Array = NDArray[np.float64]
 
 
-def wrap_angle(theta: ArrayLike) -> Array:
-    """Wrap angles to [-pi, pi)."""
+@overload
+def wrap_angle(theta: float) -> float: ...
+@overload
+def wrap_angle(theta: ArrayLike) -> Array: ...
+def wrap_angle(theta: ArrayLike) -> Array | float:
+    """Wrap angles to [-pi, pi). A float stays a float, with the same bits: the matchers
+    wrap one angle per iteration, where the array path costs 4x as much."""
+    if isinstance(theta, float):
+        return (theta + np.pi) % (2.0 * np.pi) - np.pi
     return (np.asarray(theta, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
 
 

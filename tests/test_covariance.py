@@ -152,3 +152,15 @@ def test_residual_variance_floor_and_hessian_covariance_frame() -> None:
     theta = 0.5
     cov = hessian_covariance(H, 20.0, 23, theta)
     np.testing.assert_allclose(cov, params_to_tangent(np.linalg.inv(H), theta))
+
+
+def test_solve_step_is_numpys_solve_and_falls_back_on_a_singular_hessian():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        A = rng.normal(size=(3, 3))
+        H, g = A @ A.T + 1e-3 * np.eye(3), rng.normal(size=3)
+        assert np.array_equal(solve_step(H, g), np.linalg.solve(H, g))  # the same bits
+    # a corridor: no information along x; the least-squares step leaves x alone
+    H = np.diag([0.0, 4.0, 2.0])
+    np.testing.assert_allclose(solve_step(H, np.array([1.0, 2.0, 1.0])), [0.0, 0.5, 0.5])
+    assert np.all(np.isnan(solve_step(np.full((3, 3), np.nan), np.ones(3))))
