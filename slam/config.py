@@ -194,9 +194,9 @@ class LoopClosureConfig(_Model):
     max_candidates: int = Field(3, ge=1, le=50)
     min_inliers: int = Field(60, ge=3)
     max_error_m: float = Field(0.08, gt=0)
-    # Huber, not Cauchy: a true loop after a long drift (ACES, 3-6 m) disagrees with an
-    # over-confident odometry chain by chi2 ~1e6; Cauchy's weight then all but vanishes and
-    # the map stays torn, Huber keeps a bounded pull (ACES 0.193 -> 0.041 m, Intel equal)
+    # Huber, not Cauchy: a true loop after a long drift (ACES: 5.6 m off where the graph's
+    # relative sigma is 1.3 m) has chi2 ~1e6 against the graph; Cauchy's weight then all but
+    # vanishes and the map stays torn, Huber keeps a bounded pull (ACES 0.193 -> 0.041 m)
     robust_kernel: str = Field("huber", pattern="^(huber|cauchy|none)$")
     robust_k: float = Field(1.0, gt=0)
     # correlative search for the loops the gated local search cannot close (large drift):
