@@ -9,11 +9,14 @@ Durability: WAL journal; ``synchronous=FULL`` by default, i.e. each commit fsync
 WAL before ``commit()`` returns, and the service replies only after that (see
 settings.Synchronous for NORMAL). One connection, shared by the worker threads behind a
 lock: SQLite admits one writer at a time anyway and a commit is short next to a scan
-match.
+match. WAL checkpoints (copying committed pages into the database file) run in a thread
+of their own on its own connection (_Checkpointer), not inside whichever request's
+commit crossed SQLite's threshold: that cost the 3D scans ~2 ms each on average.
 """
 
 from __future__ import annotations
 
+import logging
 import sqlite3
 import threading
 from collections.abc import Iterator, Sequence
@@ -21,6 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.errors import Conflict
+
+log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
 
@@ -71,21 +76,27 @@ class EventRow:
 
 
 class Store:
-    def __init__(self, path: Path, synchronous: str = "FULL") -> None:
+    def __init__(
+        self, path: Path, synchronous: str = "FULL", checkpoint_interval_s: float = 1.0
+    ) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         # autocommit mode: transactions are explicit BEGIN IMMEDIATE ... COMMIT
         self._db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
         self._lock = threading.Lock()
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute(f"PRAGMA synchronous={synchronous}")
+        self._db.execute("PRAGMA wal_autocheckpoint=0")  # the _Checkpointer's job
         self._db.execute("PRAGMA foreign_keys=ON")
         version = self._db.execute("PRAGMA user_version").fetchone()[0]
         if version not in (0, SCHEMA_VERSION):
             raise RuntimeError(f"{path}: store schema version {version}, expected 1")
         self._db.executescript(_SCHEMA)
         self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        self._checkpointer = _Checkpointer(path, checkpoint_interval_s)
 
     def close(self) -> None:
+        """Stop the checkpoints; closing the last connection checkpoints the whole WAL."""
+        self._checkpointer.stop()
         with self._lock:
             self._db.close()
 
@@ -165,6 +176,35 @@ class Store:
 
     def _transaction(self) -> _Transaction:
         return _Transaction(self._db)
+
+
+class _Checkpointer:
+    """A PASSIVE checkpoint every interval_s on a connection of its own: it copies the
+    committed WAL pages into the database file while requests go on appending to the WAL
+    (a passive checkpoint never blocks a writer); SQLite then reuses the WAL from its
+    start. Checkpoints do not change durability: a commit is durable in the WAL."""
+
+    def __init__(self, path: Path, interval_s: float) -> None:
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, args=(path, interval_s), name="slamd-checkpoint", daemon=True
+        )
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self._thread.join()
+
+    def _run(self, path: Path, interval_s: float) -> None:
+        db = sqlite3.connect(path, isolation_level=None)
+        try:
+            while not self._stopping.wait(interval_s):
+                try:
+                    db.execute("PRAGMA wal_checkpoint(PASSIVE)")
+                except sqlite3.Error:  # e.g. the disk is full: the WAL grows until it is not
+                    log.exception("%s: WAL checkpoint failed", path)
+        finally:
+            db.close()
 
 
 class _Transaction:

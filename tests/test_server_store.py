@@ -141,3 +141,35 @@ def test_a_deleted_map_stays_deleted(tmp_path):
         assert c.get("/maps").json() == []
     with sqlite3.connect(tmp_path / "slamd.sqlite3") as db:
         assert db.execute("SELECT count(*) FROM events").fetchone()[0] == 0
+
+
+def _big_events(n: int, kb: int) -> list:
+    from server.store import EventRow
+
+    text = "x" * (kb * 1024)
+    return [EventRow(k, "scan", 0, k, text, "{}", float(k)) for k in range(n)]
+
+
+def test_wal_checkpoints_run_beside_the_commits_not_in_them(tmp_path):
+    from server.store import Store
+
+    # no checkpoint within the test: 8 MB of commits stay in the WAL, none in the file
+    lazy = Store(tmp_path / "lazy.sqlite3", checkpoint_interval_s=3600.0)
+    map_id = lazy.create_map("m", 2, "{}", 0.0)
+    for e in _big_events(16, 512):
+        lazy.append(map_id, [e])
+    assert (tmp_path / "lazy.sqlite3").stat().st_size < 1_000_000
+    assert (tmp_path / "lazy.sqlite3-wal").stat().st_size > 8_000_000
+    lazy.close()  # the last connection checkpoints everything
+    assert (tmp_path / "lazy.sqlite3").stat().st_size > 8_000_000
+    # with a checkpoint every 0.1 s the pages reach the file while the store is open
+    eager = Store(tmp_path / "eager.sqlite3", checkpoint_interval_s=0.1)
+    map_id = eager.create_map("m", 2, "{}", 0.0)
+    for e in _big_events(16, 512):
+        eager.append(map_id, [e])
+    deadline = time.monotonic() + 10.0
+    while (tmp_path / "eager.sqlite3").stat().st_size < 8_000_000:
+        assert time.monotonic() < deadline, "no checkpoint within 10 s"
+        time.sleep(0.05)
+    assert len(list(eager.events(map_id))) == 16
+    eager.close()
