@@ -60,7 +60,6 @@ __all__ = [
     "LoopReport",
     "NoLoopClosure",
     "make_loop_closer",
-    "run_steps",
 ]
 
 ReferencePoints = Callable[[int], Points2D]
@@ -319,8 +318,8 @@ class LoopClosureSearch(_StepwiseSearch):
         if row >= ids.size or ids[row] != node:
             graph.pose(node)  # raises the GraphError that says why
         P_n = graph.marginal_covariance(node)
-        self._sigma2_bound.setdefault(node, _max_eig_xy(P_n))
         sigma2_n = _max_eig_xy(P_n)
+        self._sigma2_bound.setdefault(node, sigma2_n)
 
         # Euclidean pre-filter. Cov(p_n - p_i) <= 2 (Sigma_n + Sigma_i) and the gate's D^2
         # is at least (|t| - r)^2 / lambda_max(Cov), so nodes beyond this bound cannot pass.

@@ -303,15 +303,17 @@ class Session:
             )
             if result is not None:
                 self.graph.add_scan_match(prev, node, result.T_ref_new, result.covariance)
-        if self.graph.update():  # with the loops held since the last batch
-            self._refresh_local_maps()
+        loops = self.graph.update()  # with the loops held since the last batch
         self._keyframes[node] = _Keyframe(node, traj.trajectory_id, scan.stamp, scan, T_bl, points)
         traj.keyframes.append(node)
         traj.kf_odom = odom
         traj.last_odom = odom
         traj.T_kf_scan = np.zeros(3)
         self.stats.nodes += 1
-        self._rebuild_local_map(traj)
+        if loops:  # every trajectory's local map at the moved poses, this one's with the node
+            self._refresh_local_maps()
+        else:
+            self._rebuild_local_map(traj)
         return node
 
     def _refresh_local_maps(self) -> None:

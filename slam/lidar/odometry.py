@@ -267,7 +267,7 @@ class LidarOdometry:
             delta = delta_sweep
         kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(T_prior) @ T_new)
         kiss.local_map.update(downsampled, T_new)
-        kiss.last_delta = np.linalg.inv(kiss.last_pose) @ T_new
+        kiss.last_delta = delta_sweep  # the final T_new's: the loop always ends on a break
         kiss.last_pose = T_new
         self._recent_xi = [*self._recent_xi, se3_log(kiss.last_delta)][-self.deskew_window :]
         return (

@@ -377,17 +377,19 @@ class Session3D:
         """
         traj = self._trajectory(trajectory_id)
         poses = self.graph.poses()
-        after = dict(itertools.pairwise(traj.keyframes))
+        # per keyframe a: (t_a, t_b, Log(O_a_b^-1 T_a^-1 T_b)) towards the next keyframe b
+        correction: dict[int, tuple[float, float, Array]] = {}
+        for a, b in itertools.pairwise(traj.keyframes):
+            a_kf, b_kf = self._keyframes[a], self._keyframes[b]
+            O_a_b = se3_between(a_kf.odometry.T_world_sensor, b_kf.odometry.T_world_sensor)
+            D = np.linalg.inv(O_a_b) @ se3_between(poses[a], poses[b])
+            correction[a] = (a_kf.stamp, b_kf.stamp, se3_log(D))
         T = []
         for n, off, stamp in zip(traj.nodes, traj.offsets, traj.stamps, strict=True):
             T_n = poses[n] @ off
-            a_kf = self._keyframes[n]
-            b_kf = self._keyframes.get(after.get(n, -1))
-            if b_kf is not None and b_kf.stamp > stamp > a_kf.stamp:
-                O_a_b = se3_between(a_kf.odometry.T_world_sensor, b_kf.odometry.T_world_sensor)
-                D = np.linalg.inv(O_a_b) @ se3_between(poses[n], poses[b_kf.node_id])
-                alpha = (stamp - a_kf.stamp) / (b_kf.stamp - a_kf.stamp)
-                T_n = T_n @ se3_exp(alpha * se3_log(D))
+            if n in correction and correction[n][1] > stamp > correction[n][0]:
+                t_a, t_b, xi = correction[n]
+                T_n = T_n @ se3_exp((stamp - t_a) / (t_b - t_a) * xi)
             T.append(T_n)
         return np.array(traj.stamps), np.array(T).reshape(-1, 4, 4)
 
