@@ -253,13 +253,22 @@ def rotate_cov_point(
 
 
 @njit(cache=True, error_model="numpy")
+def compound_point(
+    q: Array, c: float, s: float, n_x: float, n_y: float
+) -> tuple[float, float, float, float]:
+    """q (+) n and the theta column (u, v) of Jq for one point; c, s = cos, sin q_theta."""
+    rx = c * n_x - s * n_y
+    ry = s * n_x + c * n_y
+    return rx + q[0], ry + q[1], -ry, rx
+
+
+@njit(cache=True, error_model="numpy")
 def _transformed(T: Array, xy: FloatArray, cov: FloatArray) -> tuple[FloatArray, FloatArray]:
     """T (+) xy (N, 2) and R(theta) cov R(theta)^T (N, 2, 2)."""
     c, s = np.cos(T[2]), np.sin(T[2])
     xy_T, cov_T = np.empty_like(xy), np.empty_like(cov)
     for i in range(xy.shape[0]):
-        xy_T[i, 0] = c * xy[i, 0] - s * xy[i, 1] + T[0]
-        xy_T[i, 1] = s * xy[i, 0] + c * xy[i, 1] + T[1]
+        xy_T[i, 0], xy_T[i, 1], _, _ = compound_point(T, c, s, xy[i, 0], xy[i, 1])
         r_xx, r_xy, r_yy = rotate_cov_point(c, s, cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 1])
         cov_T[i, 0, 0], cov_T[i, 0, 1], cov_T[i, 1, 0], cov_T[i, 1, 1] = r_xx, r_xy, r_xy, r_yy
     return xy_T, cov_T

@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from slam.errors import MatchError
 from slam.geometry import Array, wrap_angle
 from slam.matching.kernels import Grid
-from slam.scan import NORMAL_NEIGHBOURS, Points2D, line_scatter, rotate_cov_point
+from slam.scan import NORMAL_NEIGHBOURS, Points2D, compound_point, line_scatter, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
 
@@ -205,16 +205,6 @@ def rotate_cov(
     for i in range(p_xx.shape[0]):
         r_xx[i], r_xy[i], r_yy[i] = rotate_cov_point(c, s, p_xx[i], p_xy[i], p_yy[i])
     return r_xx, r_xy, r_yy
-
-
-@njit(cache=True, error_model="numpy")
-def compound_point(
-    q: Array, c: float, s: float, n_x: float, n_y: float
-) -> tuple[float, float, float, float]:
-    """q (+) n and the theta column (u, v) of Jq for one point; c, s = cos, sin q_theta."""
-    rx = c * n_x - s * n_y
-    ry = s * n_x + c * n_y
-    return rx + q[0], ry + q[1], -ry, rx
 
 
 @njit(cache=True, error_model="numpy")

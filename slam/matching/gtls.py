@@ -63,7 +63,6 @@ from slam.geometry import Array, wrap_angle
 from slam.matching.associate import (
     Settling,
     compound,
-    compound_point,
     reference_model,
     validate_pose_inputs,
 )
@@ -80,7 +79,7 @@ from slam.matching.trimmed import (
     trim,
     trimmed_fit,
 )
-from slam.scan import Points2D, rotate_cov_point
+from slam.scan import Points2D, compound_point, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
 

@@ -40,12 +40,11 @@ from slam.geometry import Array, wrap_angle
 from slam.matching.associate import (
     Settling,
     compound,
-    compound_point,
     nearest,
     validate_pose_inputs,
 )
 from slam.matching.base import MatchResult
-from slam.scan import Points2D, rotate_cov_point
+from slam.scan import Points2D, compound_point, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]

@@ -64,12 +64,11 @@ from slam.matching.associate import (
     Settling,
     chi2_2dof,
     compound,
-    compound_point,
     reference_model,
     validate_pose_inputs,
 )
 from slam.matching.base import MatchResult, failed_result
-from slam.scan import Points2D, rotate_cov_point
+from slam.scan import Points2D, compound_point, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
 
