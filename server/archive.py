@@ -3,8 +3,9 @@
 Line 1 is the header ``{"format": "slamd-map", "version": 1, "name", "dimension",
 "config", "created_at"}``; every further line is one event of the map's log, in order,
 ``{"kind", "trajectory", "scan_seq", "request", "reply", "created_at"}`` with request and
-reply as JSON objects. Readable with ``zcat``; an import replays the events through the
-same checks and commands as live requests.
+reply as JSON objects (a cloud's arrays as base64, as a client sends them, whatever
+their form in the store). Readable with ``zcat``; an import replays the events through
+the same checks and commands as live requests.
 """
 
 from __future__ import annotations
@@ -13,12 +14,13 @@ import gzip
 import io
 import json
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from server.errors import InvalidField
+from server.schemas3d import Float32Base64
 from server.store import EventRow, MapRow
 
 FORMAT = "slamd-map"
@@ -52,7 +54,11 @@ class ArchiveEvent(BaseModel):
     created_at: UnixTime
 
 
-def dump(row: MapRow, events: Iterable[EventRow]) -> bytes:
+def dump(
+    row: MapRow, events: Iterable[EventRow], request_data: Callable[[str, bytes | None], Any]
+) -> bytes:
+    """The archive of a map; request_data (the map state's) makes a stored row's request
+    an object again."""
     buffer = io.BytesIO()
     with gzip.GzipFile(fileobj=buffer, mode="wb", compresslevel=6, mtime=0) as out:
         header = {
@@ -69,7 +75,7 @@ def dump(row: MapRow, events: Iterable[EventRow]) -> bytes:
                 "kind": e.kind,
                 "trajectory": e.trajectory,
                 "scan_seq": e.scan_seq,
-                "request": None if e.request is None else json.loads(e.request),
+                "request": None if e.request is None else request_data(e.request, e.payload),
                 "reply": None if e.reply is None else json.loads(e.reply),
                 "created_at": e.created_at,
             }
@@ -131,4 +137,11 @@ def _invalid(line: int, exc: ValidationError) -> InvalidField:
 
 
 def _line(obj: dict[str, Any]) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode() + b"\n"
+    text = json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_base64)
+    return text.encode() + b"\n"
+
+
+def _base64(value: object) -> str:
+    if not isinstance(value, Float32Base64):
+        raise TypeError(f"{type(value).__name__} is not JSON serializable")
+    return value.text

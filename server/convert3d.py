@@ -110,7 +110,7 @@ class BinaryScanQuery(BaseModel):
 
 def binary_scan(raw: bytes, query: Mapping[str, str]) -> dict[str, Any]:
     """The JSON form (Scan3DIn) of a binary upload, so that both forms are one request:
-    the same checks, the same stored text, a retry in either form is recognised.
+    the same checks, the same stored row, a retry in either form is recognised.
 
     raw: N x 12 bytes of little-endian float32 x y z, then, with ``?timestamps=true``,
     N x 4 bytes of float32 sweep times in [0, 1].

@@ -11,7 +11,6 @@ and the routes run in the threadpool; requests to other maps go on meanwhile.
 
 from __future__ import annotations
 
-import json
 import logging
 import sqlite3
 import threading
@@ -382,7 +381,7 @@ class MapRegistry:
 
     def export(self, name: str) -> bytes:
         live = self.get(name)
-        return archive.dump(live.row, self.store.events(live.row.id))
+        return archive.dump(live.row, self.store.events(live.row.id), live.state.request_data)
 
     def import_archive(self, data: bytes, name: str | None, max_uncompressed: int) -> LiveMap:
         """A new map from an exported file, checked by replaying it in full first."""
@@ -405,9 +404,8 @@ class MapRegistry:
         rows: list[EventRow] = []
         for number, e in enumerate(events, start=2):
             where: Loc = ("body", f"line {number}")
-            request = None if e.request is None else json.dumps(e.request)
             try:
-                row, _ = state.apply_event(e.kind, e.trajectory, request, e.created_at)
+                row, _ = state.apply_event(e.kind, e.trajectory, e.request, e.created_at)
             except RequestValidationError as exc:
                 first = exc.errors()[0]
                 raise InvalidField(

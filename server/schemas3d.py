@@ -94,9 +94,9 @@ class Odometry3D(Pose3In):
 
 @dataclass(frozen=True, eq=False)
 class Float32Base64:
-    """A base64 text and the little-endian float32 values it holds, decoded once."""
+    """Little-endian float32 values that travel as base64 text; decoded once, encoded only
+    when asked (the store keeps the bytes, server/state3d.py)."""
 
-    text: str
     values: np.ndarray
 
     @classmethod
@@ -111,13 +111,16 @@ class Float32Base64:
             raise ValueError("must be standard base64 (A-Z a-z 0-9 + /, = padding)") from None
         if len(raw) % 4:
             raise ValueError(f"decodes to {len(raw)} bytes, not a whole number of float32")
-        return cls(v, np.frombuffer(raw, dtype="<f4"))
+        return cls(np.frombuffer(raw, dtype="<f4"))
 
     @classmethod
     def of_bytes(cls, raw: bytes | memoryview) -> Float32Base64:
-        """The value of raw little-endian float32 bytes (a binary upload): encoded once
-        for the stored text, the values read in place rather than decoded back."""
-        return cls(base64.b64encode(raw).decode("ascii"), np.frombuffer(raw, dtype="<f4"))
+        """The values of raw little-endian float32 bytes (a binary upload), read in place."""
+        return cls(np.frombuffer(raw, dtype="<f4"))
+
+    @property
+    def text(self) -> str:
+        return base64.b64encode(self.values.tobytes()).decode("ascii")
 
 
 Float32s = Annotated[

@@ -124,7 +124,8 @@ class NewScan(Generic[B, S]):
     seq: int
     scan: S  # the library's value, built (and so checked) at planning
     request: str  # canonical JSON
-    digest: bytes  # its blake2b (in memory only; 1.6x faster than sha256 on a 3D cloud)
+    payload: bytes | None  # the arrays it refers to (StoredRequest)
+    digest: bytes  # blake2b of both (in memory only; 1.6x faster than sha256 on a 3D cloud)
     loc: Loc
 
 
@@ -187,6 +188,15 @@ class MapState(ABC, Generic[B, S, U]):
     @abstractmethod
     def parse_scans(self, data: object, batch: bool) -> list[B]:
         """The scan request, one scan or ``{scans: [...]}`` (422 naming the field)."""
+
+    def stored_scan(self, body: B) -> tuple[str, bytes | None]:
+        """A scan request as stored: canonical JSON and the payload it refers to."""
+        return canonical_json(body), None
+
+    def request_data(self, request: str, payload: bytes | None) -> Any:
+        """The request object of a stored row, as parse_* take it: the inverse of
+        stored_scan (a row without payload is whole JSON). Pure: it reads no state."""
+        return json.loads(request)
 
     @abstractmethod
     def _start(self, body: Any) -> int:
@@ -306,8 +316,11 @@ class MapState(ABC, Generic[B, S, U]):
         for k, body in enumerate(scans):
             seq: int = body.seq  # type: ignore[attr-defined]
             where = loc + ("scans", k) if batch else loc
-            request = canonical_json(body)
-            digest = hashlib.blake2b(request.encode(), digest_size=32).digest()
+            request, payload = self.stored_scan(body)
+            hasher = hashlib.blake2b(request.encode(), digest_size=32)
+            if payload is not None:
+                hasher.update(payload)
+            digest = hasher.digest()
             first = fresh.get(seq)
             known = traj.digests.get(seq) if first is None else first[1]
             if known is not None:
@@ -325,7 +338,8 @@ class MapState(ABC, Generic[B, S, U]):
                 )
             if traj.finished:
                 raise Conflict(f"trajectory {tid} is finished and takes no new scans")
-            plan.append(NewScan(body, seq, self._scan(body, where), request, digest, where))
+            scan = self._scan(body, where)
+            plan.append(NewScan(body, seq, scan, request, payload, digest, where))
             fresh[seq] = (k, digest)
             last = seq
         return plan
@@ -363,7 +377,7 @@ class MapState(ABC, Generic[B, S, U]):
             if update.is_keyframe:
                 self.node_trajectory[update.node_id] = tid
             reply_json = stored if stored is not None else _json(reply)
-            row = self._row(SCAN, tid, item.seq, item.request, reply_json, now)
+            row = self._row(SCAN, tid, item.seq, item.request, reply_json, now, item.payload)
             out.append(AppliedScan(k, update, update_s, self.take_match_durations(), row))
         return out
 
@@ -377,7 +391,8 @@ class MapState(ABC, Generic[B, S, U]):
                 raise ValueError(
                     f"event log has a gap: expected event {self.next_event}, got {e.seq}"
                 )
-            _, agrees = self.apply_event(e.kind, e.trajectory, e.request, e.created_at, e.reply)
+            data = None if e.request is None else self.request_data(e.request, e.payload)
+            _, agrees = self.apply_event(e.kind, e.trajectory, data, e.created_at, e.reply)
             mismatches += int(not agrees)
         return mismatches
 
@@ -385,17 +400,17 @@ class MapState(ABC, Generic[B, S, U]):
         self,
         kind: str,
         trajectory: int | None,
-        request: str | None,
+        data: object,
         created_at: float,
         stored_reply: str | None = None,
     ) -> tuple[EventRow | None, bool]:
-        """Apply one logged event (a restore or an import): the row it makes (None for a
-        repeated finish) and whether it agrees with stored_reply (True when none).
+        """Apply one logged event (a restore or an import), its request as an object
+        (None for none): the row it makes (None for a repeated finish) and whether it
+        agrees with stored_reply (True when none).
 
         Raises RequestValidationError, the service's errors or ValueError on a malformed
         event, ScanFailed if the session raises.
         """
-        data = json.loads(request) if request is not None else None
         if kind == TRAJECTORY_STARTED:
             info, row = self.start_trajectory(self.parse_trajectory(data), created_at)
             if trajectory is not None and info.id != trajectory:
@@ -426,6 +441,7 @@ class MapState(ABC, Generic[B, S, U]):
         request: str | None,
         reply: BaseModel | str | None,
         now: float,
+        payload: bytes | None = None,
     ) -> EventRow:
         row = EventRow(
             seq=self.next_event,
@@ -435,6 +451,7 @@ class MapState(ABC, Generic[B, S, U]):
             request=request,
             reply=reply if reply is None or isinstance(reply, str) else _json(reply),
             created_at=now,
+            payload=payload,
         )
         self.next_event += 1
         self.version += 1

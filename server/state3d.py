@@ -3,6 +3,7 @@ map and its top-down image."""
 
 from __future__ import annotations
 
+import json
 import math
 import tempfile
 from collections.abc import Sequence
@@ -14,6 +15,7 @@ import numpy as np
 from server import convert3d
 from server.errors import InvalidField, Loc
 from server.schemas3d import (
+    Float32Base64,
     Graph3D,
     MapPoses3D,
     Scan3DBatch,
@@ -59,6 +61,31 @@ class MapState3D(MapState[Scan3DIn, PointCloud, LidarUpdate]):
 
     def parse_scans(self, data: object, batch: bool) -> list[Scan3DIn]:
         return validate(Scan3DBatch, data).scans if batch else [validate(Scan3DIn, data)]
+
+    def stored_scan(self, body: Scan3DIn) -> tuple[str, bytes]:
+        """A cloud's request as stored: its JSON, in which the cloud's arrays are their
+        byte counts, and those arrays' bytes (points, then timestamps) as the payload. No
+        base64 to make for a binary upload nor to decode on a replay, 3/4 of the bytes to
+        commit; a JSON upload and a binary one of the same cloud are stored alike."""
+        points = body.cloud.points.values
+        times = None if body.cloud.timestamps is None else body.cloud.timestamps.values
+        data = body.model_dump(mode="json", exclude={"cloud"})
+        sizes = {"points": points.nbytes, "timestamps": None if times is None else times.nbytes}
+        data["cloud"] = sizes
+        payload = b"".join([points.data] if times is None else [points.data, times.data])
+        return json.dumps(data, separators=(",", ":")), payload
+
+    def request_data(self, request: str, payload: bytes | None) -> Any:
+        data = json.loads(request)
+        if payload is None:  # not a cloud, or stored whole by schema version 1
+            return data
+        sizes, view = data["cloud"], memoryview(payload)
+        n = sizes["points"]
+        cloud = {"points": Float32Base64.of_bytes(view[:n])}
+        if sizes["timestamps"] is not None:
+            cloud["timestamps"] = Float32Base64.of_bytes(view[n : n + sizes["timestamps"]])
+        data["cloud"] = cloud
+        return data
 
     def _start(self, body: TrajectoryCreate3D) -> int:
         p, P = body.initial_pose, body.initial_covariance

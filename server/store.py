@@ -4,6 +4,8 @@ A map is its configuration plus the events that built it, in order: trajectory
 started, scan accepted (the canonical request JSON and the reply JSON sent), optimize,
 trajectory finished. Replaying the events through a fresh Session rebuilds the map
 exactly (the library is deterministic), so the log is the only state that must survive.
+A request's bulk arrays (a 3D cloud's float32 points) are kept as bytes in ``payload``,
+not as base64 inside its JSON (server/state3d.py).
 
 Durability: WAL journal; ``synchronous=FULL`` by default, i.e. each commit fsyncs the
 WAL before ``commit()`` returns, and the service replies only after that (see
@@ -27,7 +29,7 @@ from server.errors import Conflict
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2 added events.payload; a version-1 store gains the column
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS maps (
@@ -46,6 +48,7 @@ CREATE TABLE IF NOT EXISTS events (
     request     TEXT,              -- canonical request JSON
     reply       TEXT,              -- reply JSON as sent
     created_at  REAL NOT NULL,
+    payload     BLOB,              -- the request's arrays, which its JSON refers to
     PRIMARY KEY (map_id, seq)
 ) WITHOUT ROWID;
 CREATE UNIQUE INDEX IF NOT EXISTS scan_by_seq
@@ -73,6 +76,7 @@ class EventRow:
     request: str | None
     reply: str | None
     created_at: float
+    payload: bytes | None = None
 
 
 class Store:
@@ -88,10 +92,16 @@ class Store:
         self._db.execute("PRAGMA wal_autocheckpoint=0")  # the _Checkpointer's job
         self._db.execute("PRAGMA foreign_keys=ON")
         version = self._db.execute("PRAGMA user_version").fetchone()[0]
-        if version not in (0, SCHEMA_VERSION):
-            raise RuntimeError(f"{path}: store schema version {version}, expected 1")
-        self._db.executescript(_SCHEMA)
-        self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        if version not in (0, 1, SCHEMA_VERSION):
+            raise RuntimeError(
+                f"{path}: store schema version {version}, this slamd reads 1 to {SCHEMA_VERSION}"
+            )
+        with self._transaction():
+            if version == 1:  # its rows stay valid: a request without payload is whole JSON
+                self._db.execute("ALTER TABLE events ADD COLUMN payload BLOB")
+            for statement in _SCHEMA.split(";"):
+                self._db.execute(statement)
+            self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
         self._checkpointer = _Checkpointer(path, checkpoint_interval_s)
 
     def close(self) -> None:
@@ -147,7 +157,7 @@ class Store:
         """The map's log in order, read in one snapshot."""
         with self._lock:
             rows = self._db.execute(
-                "SELECT seq, kind, trajectory, scan_seq, request, reply, created_at "
+                "SELECT seq, kind, trajectory, scan_seq, request, reply, created_at, payload "
                 "FROM events WHERE map_id = ? ORDER BY seq",
                 (map_id,),
             ).fetchall()
@@ -167,9 +177,10 @@ class Store:
     def _insert(self, map_id: int, events: Sequence[EventRow]) -> None:
         self._db.executemany(
             "INSERT INTO events (map_id, seq, kind, trajectory, scan_seq, request, reply, "
-            "created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            "created_at, payload) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
             [
-                (map_id, e.seq, e.kind, e.trajectory, e.scan_seq, e.request, e.reply, e.created_at)
+                (map_id, e.seq, e.kind, e.trajectory, e.scan_seq, e.request, e.reply)
+                + (e.created_at, e.payload)
                 for e in events
             ],
         )

@@ -10,6 +10,7 @@ float32, what travels), a restart must restore the same poses, and bad clouds mu
 from __future__ import annotations
 
 import base64
+import gzip
 import io
 import json
 import sqlite3
@@ -392,7 +393,7 @@ def test_a_binary_body_is_the_same_request_as_the_json_one(served, clouds):
     assert c.delete("/maps/flat3").status_code == 204
 
 
-def test_a_new_binary_cloud_is_stored_as_its_json_form(served, clouds):
+def test_a_cloud_is_stored_as_its_bytes_whichever_form_it_came_in(served, clouds):
     c, data_dir, replies, *_ = served
     new_3d_map(c, "octets")
     query = f"?seq=0&stamp={clouds[0].stamp!r}&timestamps=true"
@@ -405,11 +406,61 @@ def test_a_new_binary_cloud_is_stored_as_its_json_form(served, clouds):
     assert r.status_code == 200 and r.json() == replies[0]  # the JSON form is a retry of it
     with sqlite3.connect(data_dir / "slamd.sqlite3") as db:
         stored = db.execute(
-            "SELECT m.name, e.request FROM events e JOIN maps m ON m.id = e.map_id "
+            "SELECT e.request, e.payload FROM events e JOIN maps m ON m.id = e.map_id "
             "WHERE e.kind = 'scan' AND e.scan_seq = 0 AND m.name IN ('city', 'octets')"
         ).fetchall()
-    assert len(stored) == 2 and stored[0][1] == stored[1][1]
+    assert len(stored) == 2 and stored[0] == stored[1]  # JSON upload (city), binary (octets)
+    request, payload = stored[0]
+    assert payload == _binary(clouds[0])  # the float32 bytes as uploaded, no base64
+    n = len(clouds[0].points)
+    assert json.loads(request)["cloud"] == {"points": 12 * n, "timestamps": 4 * n}
     assert c.delete("/maps/octets").status_code == 204
+
+
+# the events table as slamd wrote it before clouds were stored as bytes (schema version 1)
+_EVENTS_V1 = """CREATE TABLE events (
+    map_id INTEGER NOT NULL REFERENCES maps(id) ON DELETE CASCADE, seq INTEGER NOT NULL,
+    kind TEXT NOT NULL, trajectory INTEGER, scan_seq INTEGER, request TEXT, reply TEXT,
+    created_at REAL NOT NULL, PRIMARY KEY (map_id, seq)) WITHOUT ROWID"""
+
+
+def test_a_version_1_store_is_read_and_goes_on_in_version_2(served, clouds, tmp_path):
+    c, _, replies, *_ = served
+    before = poses(c, "city")
+    header, *lines = gzip.decompress(c.get("/maps/city/export").content).splitlines()
+    meta, events = json.loads(header), [json.loads(line) for line in lines]
+    with sqlite3.connect(tmp_path / "slamd.sqlite3") as db:  # a version-1 store of "city"
+        db.execute(
+            "CREATE TABLE maps (id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, "
+            "dimension INTEGER NOT NULL, config TEXT NOT NULL, created_at REAL NOT NULL)"
+        )
+        db.execute(_EVENTS_V1)
+        db.execute(
+            "INSERT INTO maps VALUES (1, 'city', 3, ?, ?)",
+            (json.dumps(meta["config"]), meta["created_at"]),
+        )
+        db.executemany(
+            "INSERT INTO events VALUES (1, ?, ?, ?, ?, ?, ?, ?)",
+            [
+                (k, e["kind"], e["trajectory"], e["scan_seq"])
+                + tuple(None if e[f] is None else json.dumps(e[f]) for f in ("request", "reply"))
+                + (e["created_at"],)
+                for k, e in enumerate(events)
+            ],
+        )
+        db.execute("PRAGMA user_version=1")
+    assert isinstance(events[1]["request"]["cloud"]["points"], str)  # base64, as v1 stored it
+    with client(tmp_path) as v2:
+        np.testing.assert_allclose(poses(v2, "city"), before, rtol=0, atol=1e-9)
+        r = v2.post(URL, json=cloud_body(3, clouds[3]))  # a retry of a version-1 row
+        assert r.status_code == 200 and r.json() == replies[3]
+        last = clouds[-1]
+        r = v2.post(URL, json=cloud_body(FRAMES, PointCloud(last.stamp + 0.1, last.points)))
+        assert r.status_code == 201, r.text
+    with sqlite3.connect(tmp_path / "slamd.sqlite3") as db:
+        assert db.execute("PRAGMA user_version").fetchone()[0] == 2
+        payloads = db.execute("SELECT payload FROM events WHERE kind = 'scan' ORDER BY seq")
+        assert [p is None for (p,) in payloads] == [True] * FRAMES + [False]
 
 
 def test_float32_base64_of_raw_bytes_is_the_parsed_text():
