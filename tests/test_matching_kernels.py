@@ -1,4 +1,5 @@
-"""The neighbour grid answers k-nearest queries exactly as a brute-force search does."""
+"""The neighbour grid answers k-nearest queries exactly as a brute-force search does,
+whatever guesses a nearest-neighbour query is given."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from slam.matching.kernels import Grid
+from slam.matching.kernels import Grid, nearest_pairs
 
 
 def _brute_force(xy: np.ndarray, points: np.ndarray, k: int, radius_m: float):
@@ -41,3 +42,23 @@ def test_grid_of_a_wide_spread_gets_coarser_cells() -> None:
     d, idx = grid.query(np.array([[1e4, 1e4 + 0.05]]), 2, 0.5)
     np.testing.assert_array_equal(idx, [[1, 2]])
     np.testing.assert_allclose(d, [[0.05, np.hypot(0.1, 0.05)]])
+
+
+def test_nearest_pairs_are_the_same_whatever_the_hint() -> None:
+    """The guess only bounds the search: right, wrong, missing or stale guesses (and ties)
+    give the brute-force nearest; the hint then holds it."""
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-5.0, 5.0, (400, 2))
+    xy[:100] = np.round(xy[:100], 1)  # ties
+    points = np.vstack((rng.uniform(-6.0, 6.0, (300, 2)), xy[:50] + 1e-3, [[100.0, -100.0]]))
+    M = len(xy)
+    _, idx_ref = _brute_force(xy, points, 1, 0.5)
+    expected_i = np.flatnonzero(idx_ref[:, 0] < M)
+    grid = Grid.build(xy).arrays
+    right = idx_ref[:, 0].copy()
+    for hint in (np.full(len(points), M), rng.integers(0, M + 1, len(points)), right):
+        hint = hint.astype(np.intp)
+        i, j = nearest_pairs(grid, points, 0.5, hint)
+        np.testing.assert_array_equal(i, expected_i)
+        np.testing.assert_array_equal(j, idx_ref[expected_i, 0])
+        np.testing.assert_array_equal(hint, idx_ref[:, 0])

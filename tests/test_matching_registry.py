@@ -12,7 +12,10 @@ from slam.geometry import between, compose
 from slam.matching import MatchResult, make_matcher, match
 from slam.matching.closed_form import CensiCovariance
 from slam.matching.ga import GAICPMatcher, GeneticMatcher
+from slam.matching.gtls import GTLSICP
 from slam.matching.icp import PointToLineICP, PointToPointICP
+from slam.matching.ida import MbICPIDAMatcher
+from slam.matching.mbicp import MbICPMatcher
 from slam.matching.pic import PICMatcher
 from slam.matching.spectral import SpectralPrealignMatcher
 
@@ -23,6 +26,9 @@ from slam.matching.spectral import SpectralPrealignMatcher
         (MatcherMethod.pic, PICMatcher),
         (MatcherMethod.icp, PointToPointICP),
         (MatcherMethod.icp_point_to_line, PointToLineICP),
+        (MatcherMethod.mbicp, MbICPMatcher),
+        (MatcherMethod.mbicp_ida, MbICPIDAMatcher),
+        (MatcherMethod.gtls_icp, GTLSICP),
     ],
 )
 def test_make_matcher_builds_each_method_with_the_config_numbers(method, cls) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from synthetic import room_pose, room_world, scan_to_map_case, simulate_scan, tangent_error
 
 from slam.errors import ConfigError, MatchError
@@ -149,6 +150,25 @@ def test_neighbourhood_covariance_of_a_straight_line(beam_order: bool) -> None:
     np.testing.assert_allclose(mid[:, 0] + mid[:, 2] - along, 0.0, atol=1e-12)
 
 
+@pytest.mark.parametrize("neighbours", [3, 8, 20])
+def test_neighbourhood_covariances_have_the_bits_of_the_vectorised_eq3(neighbours: int) -> None:
+    """The compiled sums run in numpy's order: the same bits as the (N, M + 1, 2) form."""
+    rng = np.random.default_rng(3)
+    points = Points2D.isotropic(rng.normal(0.0, 3.0, (200, 2)), 0.01)
+    for beam_order in (True, False):
+        C = neighbourhood_covariances(points, neighbours, beam_order)
+        if beam_order:
+            start = np.clip(np.arange(200) - neighbours // 2, 0, 200 - neighbours - 1)
+            idx = start[:, None] + np.arange(neighbours + 1)
+        else:
+            _, idx = cKDTree(points.xy).query(points.xy, neighbours + 1)
+        d = points.xy[idx]
+        d = d - d.mean(axis=1, keepdims=True)
+        dx, dy = d[..., 0], d[..., 1]
+        vectorised = np.column_stack(((dx * dx).sum(1), (dx * dy).sum(1), (dy * dy).sum(1)))
+        np.testing.assert_array_equal(C, vectorised / neighbours)
+
+
 # ---------------------------------------------------------------- scan matchers
 @pytest.mark.parametrize(
     ("matcher", "xy_tol_m", "theta_tol_deg"),
@@ -275,3 +295,19 @@ def test_align_correspondences_rejects_bad_arrays() -> None:
         align_correspondences(np.full((5, 2), np.nan), x, covs, covs)
     with pytest.raises(MatchError, match="T_init"):
         align_correspondences(x, x, covs, covs, T_init=(0.0, np.inf, 0.0))
+
+
+def test_gtls_needs_settle_iterations_consecutive_small_steps() -> None:
+    """settle_iterations (seed 000 IV-A's rule) applies to the Gauss-Newton stage."""
+    rng = np.random.default_rng(4)
+    T_world_ref = room_pose(rng)
+    ref = simulate_scan(WORLD, T_world_ref, rng).to_points()
+    new = simulate_scan(WORLD, compose(T_world_ref, T_REF_NEW), rng).to_points()
+    once = GTLSICP(max_correspondence_m=1.0).match(ref, new, np.zeros(3), P_INIT)
+    five = GTLSICP(max_correspondence_m=1.0, settle_iterations=5).match(
+        ref, new, np.zeros(3), P_INIT
+    )
+    assert once.converged and five.converged
+    assert five.iterations >= once.iterations + 4
+    e = between(T_REF_NEW, five.T_ref_new)
+    assert np.hypot(e[0], e[1]) < 0.02 and abs(e[2]) < np.deg2rad(0.5)

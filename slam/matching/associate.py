@@ -14,6 +14,7 @@ from __future__ import annotations
 import weakref
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Protocol
 
 import numpy as np
 from numba import njit
@@ -21,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from slam.errors import MatchError
 from slam.geometry import Array, wrap_angle
-from slam.matching.kernels import Grid
+from slam.matching.kernels import Grid, nearest_pairs
 from slam.scan import NORMAL_NEIGHBOURS, Points2D, compound_point, line_scatter, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
@@ -181,13 +182,21 @@ def reference_model(reference: Points2D) -> ReferenceModel:
 
 
 def nearest(
-    reference: Points2D, c: FloatArray, max_correspondence_m: float
+    reference: Points2D,
+    c: FloatArray,
+    max_correspondence_m: float,
+    hint: NDArray[np.intp] | None = None,
 ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """(i, j): each c_i (N, 2) that has one, its nearest reference point r_j closer than
-    max_correspondence_m [m]."""
-    dist, idx = reference_model(reference).neighbours(c, 1, max_correspondence_m)
-    i = np.flatnonzero(np.isfinite(dist[:, 0]))
-    return i, idx[i, 0]
+    max_correspondence_m [m]. hint: (N,) kernels.nearest_pairs' guesses, updated in place
+    (None: no guess; the pairs are the same either way)."""
+    grid = reference_model(reference).grid
+    if grid is None:
+        return np.empty(0, np.intp), np.empty(0, np.intp)
+    if hint is None:
+        hint = np.full(len(c), len(reference), np.intp)
+    c = np.ascontiguousarray(c, dtype=np.float64)
+    return nearest_pairs(grid.arrays, c, max_correspondence_m, hint)
 
 
 def new_cov_components(new: Points2D) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -220,11 +229,12 @@ def compound(q: Array, n: FloatArray) -> tuple[FloatArray, FloatArray, FloatArra
     return ci, u, v
 
 
-def step_converged(dq: Array, epsilon_xy_m: float, epsilon_theta_rad: float) -> bool:
-    """The correction of every coordinate is below its epsilon."""
-    return bool(
-        abs(dq[0]) < epsilon_xy_m and abs(dq[1]) < epsilon_xy_m and abs(dq[2]) < epsilon_theta_rad
-    )
+class SettlingParams(Protocol):
+    """The convergence settings a matcher holds (MatcherConfig's)."""
+
+    epsilon_xy_m: float
+    epsilon_theta_rad: float
+    settle_iterations: int
 
 
 class Settling:
@@ -249,12 +259,23 @@ class Settling:
         self.epsilon_theta_rad = epsilon_theta_rad
         self.max_cycle = max_cycle
         self.settle_iterations = settle_iterations
-        self._history: list[Array] = []
+        # the last max_cycle estimates as (x, y, theta) floats: checked once per
+        # iteration against each, where numpy scalars cost several times as much
+        self._history: list[list[float]] = []
         self._small = 0  # consecutive small steps so far
+
+    @classmethod
+    def of(cls, matcher: SettlingParams) -> Settling:
+        """A fresh Settling with a matcher's epsilons and settle_iterations."""
+        return cls(
+            matcher.epsilon_xy_m,
+            matcher.epsilon_theta_rad,
+            settle_iterations=matcher.settle_iterations,
+        )
 
     def __call__(self, q_prev: Array, q: Array) -> Array | None:
         """The final estimate if settled after the step q_prev -> q, else None."""
-        self._history.append(q_prev)
+        self._history.append(q_prev.tolist())
         del self._history[: -self.max_cycle]
         final = self._small_step(q)
         self._small = self._small + 1 if final is not None else 0
@@ -263,10 +284,13 @@ class Settling:
     def _small_step(self, q: Array) -> Array | None:
         """q if q_prev -> q was small, the cycle's mean if it closed a cycle, else None."""
         eps_xy, eps_th = self.epsilon_xy_m, self.epsilon_theta_rad
-        for back, q_old in enumerate(reversed(self._history)):
-            dq = q - q_old
-            dq[2] = wrap_angle(dq[2])
-            if step_converged(dq, eps_xy, eps_th):
+        x, y, theta = q.tolist()
+        for back, (x_old, y_old, theta_old) in enumerate(reversed(self._history)):
+            if (
+                abs(x - x_old) < eps_xy
+                and abs(y - y_old) < eps_xy
+                and abs(wrap_angle(theta - theta_old)) < eps_th
+            ):
                 if back == 0:
                     return q
                 cycle = np.array(self._history[-(back + 1) :])

@@ -76,6 +76,7 @@ from slam.matching.trimmed import (
     check_trim_fraction,
     isotropic_covariance,
     nearest_within,
+    pair_distance_sq,
     trim,
     trimmed_fit,
 )
@@ -111,10 +112,63 @@ def neighbourhood_covariances(
         idx = start[:, None] + np.arange(m + 1)
     else:
         _, idx = reference_model(points).neighbours(xy, m + 1, np.inf)
-    d = xy[idx]  # (N, M + 1, 2): p_k
-    d = d - d.mean(axis=1, keepdims=True)  # p_k - p_bar
-    dx, dy = d[..., 0], d[..., 1]
-    return np.column_stack(((dx * dx).sum(1), (dx * dy).sum(1), (dy * dy).sum(1))) / m
+    return _scatter(xy, np.ascontiguousarray(idx), m)
+
+
+@njit(cache=True, error_model="numpy")
+def _scatter(xy: FloatArray, idx: IntArray, m: int) -> FloatArray:
+    """eq. (3) for the neighbourhoods xy[idx[i]] (idx: (N, M + 1)), as (xx, xy, yy).
+
+    The sums run in numpy's order (the mean in sequence, the scatter pairwise, as
+    d.mean(axis=1) and (dx * dx).sum(1) of the (N, M + 1, 2) gather), so the bits are
+    those of the vectorised form, without its (N, M + 1, 2) temporaries.
+    """
+    N, K = idx.shape
+    out = np.empty((N, 3))
+    d_x, d_y, prod = np.empty(K), np.empty(K), np.empty(K)
+    for i in range(N):
+        mean_x, mean_y = xy[idx[i, 0], 0], xy[idx[i, 0], 1]
+        for k in range(1, K):
+            mean_x += xy[idx[i, k], 0]
+            mean_y += xy[idx[i, k], 1]
+        mean_x, mean_y = mean_x / K, mean_y / K  # p_bar
+        for k in range(K):
+            d_x[k], d_y[k] = xy[idx[i, k], 0] - mean_x, xy[idx[i, k], 1] - mean_y  # p_k - p_bar
+        for k in range(K):
+            prod[k] = d_x[k] * d_x[k]
+        out[i, 0] = _pairwise_sum(prod) / m
+        for k in range(K):
+            prod[k] = d_x[k] * d_y[k]
+        out[i, 1] = _pairwise_sum(prod) / m
+        for k in range(K):
+            prod[k] = d_y[k] * d_y[k]
+        out[i, 2] = _pairwise_sum(prod) / m
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _pairwise_sum(v: FloatArray) -> float:
+    """numpy's pairwise summation of v (n,): blocks of <= 128 in eight partial sums."""
+    n = v.shape[0]
+    if n > 128:
+        half = n // 2
+        half -= half % 8
+        return _pairwise_sum(v[:half]) + _pairwise_sum(v[half:])
+    if n < 8:
+        s = 0.0
+        for k in range(n):
+            s += v[k]
+        return s
+    r0, r1, r2, r3, r4, r5, r6, r7 = v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7]
+    i = 8
+    while i < n - n % 8:
+        r0, r1, r2, r3 = r0 + v[i], r1 + v[i + 1], r2 + v[i + 2], r3 + v[i + 3]
+        r4, r5, r6, r7 = r4 + v[i + 4], r5 + v[i + 5], r6 + v[i + 6], r7 + v[i + 7]
+        i += 8
+    s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    for k in range(i, n):
+        s += v[k]
+    return s
 
 
 def _covariances(points: Points2D, neighbours: int) -> FloatArray:
@@ -155,8 +209,7 @@ def gtls_fit(
     for k in range(1, max_iterations + 1):
         c, _, _ = compound(q, x)  # q_i = R x_i + t
         i, j = associate(c)
-        e = y[j] - c[i]  # y_i - q_i
-        keep = trim(np.sum(e * e, axis=1), trim_fraction)  # III-E: spatial distance
+        keep = trim(pair_distance_sq(y, c, i, j), trim_fraction)  # III-E: spatial distance
         i, j = i[keep], j[keep]
         if i.size < min_pairs:
             return TrimmedFit(q0, i, j, k, False, False), H, chi2
@@ -208,6 +261,8 @@ class GTLSICP(TrimmedICP):
     cycles, associate.Settling), each stage within max_iterations. neighbours: M of eq.
     (3). min_variance_m2 [m^2]: added to each pair's covariance. requery_m [m]: pairs
     are re-found only when some point moved more than this since the last search.
+    settle_iterations: consecutive small steps that end the Gauss-Newton stage (Settling;
+    the trimmed stage keeps its MSE test).
     """
 
     name = "gtls_icp"
@@ -220,6 +275,7 @@ class GTLSICP(TrimmedICP):
         neighbours: int = 8,
         min_variance_m2: float = 1e-6,
         requery_m: float = 0.005,
+        settle_iterations: int = 1,
         **trimmed_params: Any,
     ) -> None:
         super().__init__(**trimmed_params)
@@ -228,6 +284,7 @@ class GTLSICP(TrimmedICP):
         self.neighbours = neighbours
         self.min_variance_m2 = min_variance_m2
         self.requery_m = requery_m
+        self.settle_iterations = settle_iterations
 
     def match(
         self, reference: Points2D, new: Points2D, T_init: ArrayLike, P_init: ArrayLike
@@ -253,7 +310,7 @@ class GTLSICP(TrimmedICP):
             associate,
             start.q,
             self.trim_fraction,
-            Settling(self.epsilon_xy_m, self.epsilon_theta_rad),
+            Settling.of(self),
             self.max_iterations,
             self.min_inliers,
             self.min_variance_m2,

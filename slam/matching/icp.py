@@ -41,9 +41,11 @@ from slam.matching.associate import (
     Settling,
     compound,
     nearest,
+    reference_model,
     validate_pose_inputs,
 )
 from slam.matching.base import MatchResult
+from slam.matching.kernels import GridArrays, nearest_pairs
 from slam.scan import Points2D, compound_point, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
@@ -75,12 +77,6 @@ class _ICPBase:
         self.min_inliers = max(min_inliers, 3)
         self.trim_factor = trim_factor
         self.settle_iterations = settle_iterations
-
-    def _settling(self) -> Settling:
-        """Consecutive steps below epsilon that end the match: settle_iterations."""
-        return Settling(
-            self.epsilon_xy_m, self.epsilon_theta_rad, settle_iterations=self.settle_iterations
-        )
 
     def _result(
         self,
@@ -123,21 +119,18 @@ class PointToPointICP(_ICPBase):
         if len(reference) < 3 or len(new) < 3:
             return self._result(T_init, P_init.copy(), False, 0, 0, float("inf"))
         r, n = reference.xy, new.xy
+        grid = reference_model(reference).grid.arrays  # type: ignore[union-attr]
+        hint = np.full(len(new), len(reference), np.intp)  # each c_i's last partner
         q = T_init.copy()
         converged = False
-        settle = self._settling()
+        settle = Settling.of(self)
         for k in range(1, self.max_iterations + 1):
-            c, _, _ = compound(q, n)
-            i, j = _trim_point_pairs(
-                r,
-                c,
-                *nearest(reference, c, self.max_correspondence_m),
-                self.trim_factor,
-                self.min_trim_m,
+            q_next, i, j = _point_iteration(
+                grid, r, n, q, self.max_correspondence_m, self.trim_factor, self.min_trim_m, hint
             )
             if i.size < self.min_inliers:
                 return self._result(T_init, P_init.copy(), False, k, int(i.size), float("inf"))
-            q_prev, q = q, closed_form(n[i], r[j])
+            q_prev, q = q, q_next
             final = settle(q_prev, q)
             if final is not None:
                 q, converged = final, True
@@ -149,6 +142,29 @@ class PointToPointICP(_ICPBase):
         cov = hessian_covariance(H, chi2, 2 * i.size, float(q[2]))
         rms = float(np.sqrt(chi2 / i.size))
         return self._result(q, cov, converged, k, int(i.size), rms)
+
+
+@njit(cache=True, error_model="numpy")
+def _point_iteration(
+    grid: GridArrays,
+    r: FloatArray,
+    n: FloatArray,
+    q: Array,
+    max_correspondence_m: float,
+    trim_factor: float,
+    min_trim_m: float,
+    hint: IntArray,
+) -> tuple[Array, IntArray, IntArray]:
+    """One point-to-point iteration from q: c_i = q (+) n_i, each c_i's nearest r_j in
+    the grid of r (M, 2) within max_correspondence_m (hint: nearest_pairs'), trimmed;
+    returns the closed form of the kept pairs (i, j) (q itself when fewer than 3 are
+    kept) and the pairs."""
+    c, _, _ = compound(q, n)
+    i, j = nearest_pairs(grid, c, max_correspondence_m, hint)
+    i, j = _trim_point_pairs(r, c, i, j, trim_factor, min_trim_m)
+    if i.shape[0] < 3:
+        return q.copy(), i, j
+    return closed_form(n[i], r[j]), i, j
 
 
 @njit(cache=True, error_model="numpy")
@@ -206,12 +222,13 @@ class PointToLineICP(_ICPBase):
         if len(reference) < 3 or len(new) < 3:
             return self._result(T_init, P_init.copy(), False, 0, 0, float("inf"))
         normals, r, n = reference.normals, reference.xy, new.xy
+        hint = np.full(len(new), len(reference), np.intp)  # each c_i's last partner
         q = T_init.copy()
         converged = False
-        settle = self._settling()
+        settle = Settling.of(self)
         for k in range(1, self.max_iterations + 1):
             c, _, _ = compound(q, n)
-            i, j = nearest(reference, c, self.max_correspondence_m)
+            i, j = nearest(reference, c, self.max_correspondence_m, hint)
             H, g, chi2, pairs, rms_m = _line_normal_equations(
                 r, normals, reference.cov, n, new.cov, q, i, j, self.trim_factor
             )

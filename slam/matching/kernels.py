@@ -4,7 +4,9 @@ A matcher queries the k nearest reference points of ~200 new points a few times 
 match; scipy's cKDTree costs ~50 us per call plus ~0.5 us per point there, several
 times the compiled iteration itself. The grid is built once per reference (counting
 sort of the points by cell, O(M + cells)) and answers a query by scanning the cells
-within the search radius, compiled.
+within the search radius, compiled. An iterating matcher's nearest-neighbour query
+(nearest_pairs) also takes each point's last partner: only the cells as near as it are
+scanned, with the same answer.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ class Grid:
     def build(cls, xy: FloatArray, cell_m: float = CELL_M) -> Grid:
         """The grid of xy (M, 2) [m], M >= 1, with cells of cell_m [m] (or coarser)."""
         xy = np.ascontiguousarray(xy, dtype=np.float64)
-        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        lo, hi = _bounds(xy)
         cols, rows = (int(s // cell_m) + 1 for s in hi - lo)
         while cols * rows > _MAX_CELLS:
             cell_m *= 2.0
@@ -52,24 +54,100 @@ class Grid:
         start, order = _bin(xy, lo, cell_m, cols, rows)
         return cls(xy, lo, cell_m, cols, rows, start, order)
 
+    @property
+    def arrays(self) -> GridArrays:
+        """The fields as one tuple, for compiled callers of knn and nearest_pairs."""
+        return (self.xy, self.origin, self.cell_m, self.cols, self.rows, self.start, self.order)
+
     def query(
         self, points: FloatArray, k: int, distance_upper_bound: float
     ) -> tuple[FloatArray, IntArray]:
         """(d, idx), each (N, k): the k nearest grid points of each point, nearest first,
         closer than distance_upper_bound [m]; missing ones are (inf, M), as cKDTree.query.
         """
-        return _knn(
-            self.xy,
-            self.origin,
-            self.cell_m,
-            self.cols,
-            self.rows,
-            self.start,
-            self.order,
-            np.ascontiguousarray(points, dtype=np.float64),
-            k,
-            distance_upper_bound,
-        )
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        xy, origin, cell_m, cols, rows, start, order = self.arrays
+        return _query(xy, origin, cell_m, cols, rows, start, order, points, k, distance_upper_bound)
+
+
+# Grid's fields in order: xy, origin, cell_m, cols, rows, start, order
+GridArrays = tuple[FloatArray, FloatArray, float, int, int, IntArray, IntArray]
+
+
+@njit(cache=True, error_model="numpy")
+def _bounds(xy: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """xy.min(axis=0), xy.max(axis=0) of xy (M, 2), M >= 1 (NaN propagates), compiled:
+    numpy's reduction along the long axis of an (M, 2) array costs as much as a query."""
+    lo, hi = xy[0].copy(), xy[0].copy()
+    for i in range(1, xy.shape[0]):
+        for a in range(2):
+            v = xy[i, a]
+            if v < lo[a] or np.isnan(v):
+                lo[a] = v
+            if v > hi[a] or np.isnan(v):
+                hi[a] = v
+    return lo, hi
+
+
+@njit(cache=True, error_model="numpy")
+def knn(
+    grid: GridArrays, points: FloatArray, k: int, radius_m: float
+) -> tuple[FloatArray, IntArray]:
+    """Grid.query of points (N, 2) [m] (contiguous), callable from compiled code."""
+    xy, origin, cell_m, cols, rows, start, order = grid
+    return _query(xy, origin, cell_m, cols, rows, start, order, points, k, radius_m)
+
+
+@njit(cache=True, error_model="numpy")
+def _query(
+    xy: FloatArray,
+    origin: FloatArray,
+    cell_m: float,
+    cols: int,
+    rows: int,
+    start: IntArray,
+    order: IntArray,
+    points: FloatArray,
+    k: int,
+    radius_m: float,
+) -> tuple[FloatArray, IntArray]:
+    """knn with the grid's fields one by one: Python dispatches that ~20 us faster than
+    a call with them in a tuple."""
+    N, M = points.shape[0], xy.shape[0]
+    d2, idx = np.full((N, k), np.inf), np.full((N, k), M, np.intp)
+    reach = np.full(N, radius_m)
+    _search(xy, origin, cell_m, cols, rows, start, order, points, radius_m, reach, d2, idx)
+    return np.sqrt(d2), idx
+
+
+@njit(cache=True, error_model="numpy")
+def nearest_pairs(
+    grid: GridArrays, points: FloatArray, radius_m: float, hint: IntArray
+) -> tuple[IntArray, IntArray]:
+    """(i, j): each of points (N, 2) [m] that has one, its nearest grid point j closer
+    than radius_m [m] (Grid.query with k = 1).
+
+    hint: (N,) a guess of each point's nearest grid point (M: none), e.g. the last
+    iteration's; the search only looks as far as the guess, so the answer is the same
+    whatever the guess. Updated in place to the nearest found (M: none).
+    """
+    xy, origin, cell_m, cols, rows, start, order = grid
+    N, M = points.shape[0], xy.shape[0]
+    d2, idx = np.full((N, 1), np.inf), np.full((N, 1), M, np.intp)
+    reach = np.full(N, radius_m)
+    r2 = radius_m * radius_m
+    for i in range(N):
+        h = hint[i]
+        if 0 <= h < M:
+            e2 = (xy[h, 0] - points[i, 0]) ** 2 + (xy[h, 1] - points[i, 1]) ** 2  # as _search
+            if e2 < r2:
+                d2[i, 0], idx[i, 0] = e2, h
+                # a rounding margin: every point as near as h lies in the cells scanned
+                reach[i] = min(radius_m, np.sqrt(e2) * (1.0 + 1e-9) + 1e-12)
+    _search(xy, origin, cell_m, cols, rows, start, order, points, radius_m, reach, d2, idx)
+    hint[:] = idx[:, 0]
+    i = np.flatnonzero(np.isfinite(d2[:, 0]))
+    return i, idx[i, 0]
 
 
 @njit(cache=True, error_model="numpy")
@@ -111,7 +189,7 @@ def _insert(d2: FloatArray, idx: IntArray, e2: float, j: int) -> None:
 
 
 @njit(cache=True, error_model="numpy")
-def _knn(
+def _search(
     xy: FloatArray,
     origin: FloatArray,
     cell_m: float,
@@ -120,23 +198,24 @@ def _knn(
     start: IntArray,
     order: IntArray,
     points: FloatArray,
-    k: int,
     radius_m: float,
-) -> tuple[FloatArray, IntArray]:
-    """Grid.query: the cells within radius_m of each point in rings around its own cell,
-    nearest ring first, until the k-th best is nearer than any point of the next ring."""
-    N, M = points.shape[0], xy.shape[0]
-    d2 = np.full((N, k), np.inf)
-    idx = np.full((N, k), M, np.intp)
-    r2 = radius_m * radius_m
-    for i in range(N):
-        p_x, p_y = points[i, 0], points[i, 1]
+    reach: FloatArray,
+    d2: FloatArray,
+    idx: IntArray,
+) -> None:
+    """Insert into each point's sorted k best (d2[i], idx[i]) (k,) every grid point closer
+    than radius_m that ranks before the k-th, from the cells within reach[i] <= radius_m
+    [m]: rings around the point's own cell, nearest ring first, until the k-th best is
+    nearer than any point of the next ring. A point that is not finite has none."""
+    k, r2 = d2.shape[1], radius_m * radius_m
+    for i in range(points.shape[0]):
+        p_x, p_y, reach_m = points[i, 0], points[i, 1], reach[i]
         if not (np.isfinite(p_x) and np.isfinite(p_y)):
-            continue  # a point that is not finite has no neighbours
-        a0 = int(max(np.floor((p_x - radius_m - origin[0]) / cell_m), 0.0))
-        a1 = int(min(np.floor((p_x + radius_m - origin[0]) / cell_m), cols - 1.0))
-        b0 = int(max(np.floor((p_y - radius_m - origin[1]) / cell_m), 0.0))
-        b1 = int(min(np.floor((p_y + radius_m - origin[1]) / cell_m), rows - 1.0))
+            continue
+        a0 = int(max(np.floor((p_x - reach_m - origin[0]) / cell_m), 0.0))
+        a1 = int(min(np.floor((p_x + reach_m - origin[0]) / cell_m), cols - 1.0))
+        b0 = int(max(np.floor((p_y - reach_m - origin[1]) / cell_m), 0.0))
+        b1 = int(min(np.floor((p_y + reach_m - origin[1]) / cell_m), rows - 1.0))
         if a0 > a1 or b0 > b1:
             continue
         ca = int(np.floor((p_x - origin[0]) / cell_m))  # the point's own cell, maybe outside
@@ -161,4 +240,3 @@ def _knn(
                         e2 = (xy[j, 0] - p_x) ** 2 + (xy[j, 1] - p_y) ** 2
                         if e2 < r2 and _before(e2, j, d2[i, k - 1], idx[i, k - 1]):
                             _insert(d2[i], idx[i], e2, j)
-    return np.sqrt(d2), idx

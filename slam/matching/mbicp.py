@@ -58,6 +58,7 @@ from slam.covariance import (
 from slam.geometry import Array, compose, wrap_angle
 from slam.matching.associate import Settling, compound, reference_model, validate_pose_inputs
 from slam.matching.base import MatchResult, failed_result
+from slam.matching.kernels import GridArrays, knn
 from slam.scan import Points2D
 
 FloatArray = NDArray[np.float64]
@@ -183,17 +184,26 @@ class MbICPMatcher:
         K = min(self.candidates, len(reference))
         q = T_init.copy()
         q[2] = wrap_angle(q[2])
+        grid = ref.grid.arrays  # type: ignore[union-attr]
+        # the last query: where the c_i were, their candidates and which are missing
         c_query = np.full_like(n, np.inf)
+        idx, miss = np.empty((0, K), np.intp), np.empty((0, K), np.bool_)
         converged = False
-        settle = Settling(
-            self.epsilon_xy_m, self.epsilon_theta_rad, settle_iterations=self.settle_iterations
-        )
+        settle = Settling.of(self)
         for k in range(1, self.max_iterations + 1):
-            c, _, _ = compound(q, n)  # c_i = q_k (+) n_i
-            if np.max(np.sum((c - c_query) ** 2, axis=1)) > self.requery_m**2:
-                dist, idx = ref.neighbours(c, K, reach_m)
-                miss, c_query = np.isinf(dist), c
-            i, a, d2 = self._associate(ref.xy_pad, idx, miss, c)
+            c, c_query, idx, miss, i, a, d2 = _metric_iteration(
+                grid,
+                ref.xy_pad,
+                n,
+                q,
+                c_query,
+                idx,
+                miss,
+                reach_m,
+                self.requery_m**2,
+                self.L_m,
+                self.max_correspondence_m,
+            )
             i, a, q_min = self._select(a, n[i], c[i], i, d2, q)
             if i.size < self.min_inliers:
                 return failed_result(self.name, T_init, P_init, k, int(i.size))
@@ -203,16 +213,6 @@ class MbICPMatcher:
                 q, converged = final, True
                 break
         return self._result(a, n[i], q, converged, k)
-
-    def _associate(
-        self, r_pad: FloatArray, idx: IntArray, miss: NDArray[np.bool_], c: FloatArray
-    ) -> tuple[IntArray, FloatArray, FloatArray]:
-        """(i, a_i, d_ap^2): c_i's d_ap-closest partner a_i, d_ap <= max_correspondence_m.
-
-        r_pad: (M + 1, 2) reference points and the neighbour query's padding row; idx, miss:
-        (N, K) the candidates of each c_i and which of them are missing.
-        """
-        return _metric_associate(r_pad, idx, miss, c, self.L_m, self.max_correspondence_m)
 
     def _select(
         self, a: FloatArray, n: FloatArray, c: FloatArray, i: IntArray, d2: FloatArray, q: Array
@@ -248,6 +248,42 @@ class MbICPMatcher:
 
 
 @njit(cache=True, error_model="numpy")
+def _metric_iteration(
+    grid: GridArrays,
+    r_pad: FloatArray,
+    n: FloatArray,
+    q: Array,
+    c_query: FloatArray,
+    idx: IntArray,
+    miss: NDArray[np.bool_],
+    reach_m: float,
+    requery_m2: float,
+    L_m: float,
+    max_correspondence_m: float,
+) -> tuple[FloatArray, FloatArray, IntArray, NDArray[np.bool_], IntArray, FloatArray, FloatArray]:
+    """Step 1 at q: c_i = q (+) n_i; its candidates (the last query's, or queried again
+    within reach_m if some c_i moved more than sqrt(requery_m2) from c_query); their
+    d_ap-closest. Returns c, the query's (c_query, idx, miss) and _metric_associate's.
+
+    r_pad: (M + 1, 2) reference points and the padding row of a miss; idx, miss: (N, K).
+    """
+    c, _, _ = compound(q, n)
+    moved2 = 0.0  # max |c_i - c_query_i|^2, NaN if any is (then no query, as np.max)
+    for k in range(c.shape[0]):
+        d_x, d_y = c[k, 0] - c_query[k, 0], c[k, 1] - c_query[k, 1]
+        e2 = d_x * d_x + d_y * d_y
+        if e2 > moved2 or np.isnan(e2):
+            moved2 = e2
+        if np.isnan(moved2):
+            break
+    if moved2 > requery_m2 or idx.shape[0] == 0:
+        dist, idx = knn(grid, c, idx.shape[1], reach_m)
+        miss, c_query = np.isinf(dist), c
+    i, a, d2 = _metric_associate(r_pad, idx, miss, c, L_m, max_correspondence_m)
+    return c, c_query, idx, miss, i, a, d2
+
+
+@njit(cache=True, error_model="numpy")
 def _metric_associate(
     r_pad: FloatArray,
     idx: IntArray,
@@ -256,7 +292,7 @@ def _metric_associate(
     L_m: float,
     max_correspondence_m: float,
 ) -> tuple[IntArray, FloatArray, FloatArray]:
-    """MbICPMatcher._associate: the closest candidate under d_ap (eq. 1), within the bound."""
+    """(i, a_i, d_ap^2): each c_i's d_ap-closest candidate a_i (eq. 1) within the bound."""
     i, a, d2 = np.empty(c.shape[0], np.intp), np.empty((c.shape[0], 2)), np.empty(c.shape[0])
     pairs = 0
     for ic in range(c.shape[0]):

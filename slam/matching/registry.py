@@ -97,6 +97,7 @@ def _local(c: MatcherConfig, method: RefineMethod) -> Matcher:
             epsilon_xy_m=c.epsilon_xy_m,
             epsilon_theta_rad=c.epsilon_theta_rad,
             neighbours=t.gtls_neighbours,
+            settle_iterations=c.settle_iterations,
             **trimmed,
         )
     mb = c.mbicp

@@ -34,6 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from slam.covariance import hessian_covariance, normal_equations_point
@@ -103,18 +104,36 @@ def trimmed_fit(
     for k in range(1, max_iterations + 1):
         c, _, _ = compound(q, x)  # R x_i + t at the previous estimate
         i, j = associate(c)
-        d2 = np.sum((y[j] - c[i]) ** 2, axis=1)
-        keep = trim(d2, trim_fraction)  # the fraction with the smallest spatial distance
+        keep = trim(pair_distance_sq(y, c, i, j), trim_fraction)  # the closest fraction
         i, j = i[keep], j[keep]
         if i.size < min_pairs:
             return TrimmedFit(q0, i, j, k, False, False)
-        q = closed_form(x[i], y[j])  # eq. (1) on the kept pairs, Arun's solution
-        c, _, _ = compound(q, x[i])
-        mse = float(np.mean(np.sum((y[j] - c) ** 2, axis=1)))
+        q, d2 = _closed_form_fit(x, y, i, j)  # eq. (1) on the kept pairs, Arun's solution
+        mse = float(np.mean(d2))
         if abs(mse_prev - mse) < mse_tolerance_m2:
             return TrimmedFit(q, i, j, k, True, True)
         mse_prev = mse
     return TrimmedFit(q, i, j, max_iterations, False, True)
+
+
+@njit(cache=True, error_model="numpy")
+def pair_distance_sq(y: FloatArray, c: FloatArray, i: IntArray, j: IntArray) -> FloatArray:
+    """|y_j - c_i|^2 [m^2] of the pairs (i, j); y (K, 2), c (N, 2) [m]."""
+    d2 = np.empty(i.shape[0])
+    for k in range(i.shape[0]):
+        e_x, e_y = y[j[k], 0] - c[i[k], 0], y[j[k], 1] - c[i[k], 1]
+        d2[k] = e_x * e_x + e_y * e_y
+    return d2
+
+
+@njit(cache=True, error_model="numpy")
+def _closed_form_fit(
+    x: FloatArray, y: FloatArray, i: IntArray, j: IntArray
+) -> tuple[Array, FloatArray]:
+    """Eq. (1)'s closed form q of the pairs (x_i, y_j) and their |y_j - q (+) x_i|^2."""
+    q = closed_form(x[i], y[j])
+    c, _, _ = compound(q, x)
+    return q, pair_distance_sq(y, c, i, j)
 
 
 def trim_consistency(fraction: float) -> float:
@@ -154,11 +173,14 @@ def nearest_within(
     they were found (0: a neighbour query at every call).
     """
     last: list[tuple[FloatArray, IntArray, IntArray]] = []
+    hint: list[IntArray] = []  # each point's last partner (associate.nearest)
 
     def associate(c: FloatArray) -> tuple[IntArray, IntArray]:
         if last and float(np.max(np.abs(c - last[0][0]))) <= requery_m:
             return last[0][1], last[0][2]
-        i, j = nearest(reference, c, max_correspondence_m)
+        if not hint:
+            hint.append(np.full(len(c), len(reference), np.intp))
+        i, j = nearest(reference, c, max_correspondence_m, hint[0])
         last[:] = [(c, i, j)]
         return i, j
 
