@@ -12,13 +12,13 @@ files); covariances are 6x6 in GTSAM's Pose3 tangent order (rotation, then trans
 
 from __future__ import annotations
 
-import base64
 import binascii
 import math
 from dataclasses import dataclass
 from typing import Annotated
 
 import numpy as np
+import pybase64
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -106,7 +106,7 @@ class Float32Base64:
         if not isinstance(v, str):
             raise ValueError("must be a base64 string")
         try:
-            raw = base64.b64decode(v, validate=True)
+            raw = pybase64.b64decode(v, validate=True)
         except (binascii.Error, ValueError):
             raise ValueError("must be standard base64 (A-Z a-z 0-9 + /, = padding)") from None
         if len(raw) % 4:
@@ -120,7 +120,7 @@ class Float32Base64:
 
     @property
     def text(self) -> str:
-        return base64.b64encode(self.values.tobytes()).decode("ascii")
+        return pybase64.b64encode(self.values.tobytes()).decode("ascii")
 
 
 Float32s = Annotated[
