@@ -4,9 +4,11 @@
 + point-to-plane ICP from a far-off start), the translation [m] and rotation [deg] error
 against relative.txt (T_target_source, target 251370668.pcd) and the median wall time per
 registration over --repeat runs (clouds prepared once per method, outside the timing, as a
-loop-closure verifier reuses them; the preparation time is printed separately; kiss-icp's
-time includes its own voxelization of the 69k-point source). The
-target column is the issue's 2 cm / 0.2 deg. Part (b) (the simulated sequence) is G2b's.
+loop-closure verifier reuses them; the preparation time is printed separately, with the
+fine stage's cloud where it runs; kiss-icp's time includes its own voxelization of the
+69k-point source). Each Open3D method runs without and with the fine GICP stage
+(CloudRegistration refine). The target column is the issue's 2 cm / 0.2 deg. Part (b):
+the simulated sequence.
 
 Run: .venv/bin/python bench/lidar3d.py --part a [--repeat 5]
 """
@@ -71,20 +73,34 @@ def part_a(repeat: int, voxel_m: float) -> list[tuple[str, float, float, float, 
     ms = 1e3 * float(np.median(times))
     rows.append(("kiss-icp (1.0 m voxel, map = target)", *_errors(T_ref, T), ms, 0.0))
 
-    reg = CloudRegistration(voxel_size_m=voxel_m, max_correspondence_m=1.0)
+    for refine in (False, True):
+        reg = CloudRegistration(voxel_size_m=voxel_m, max_correspondence_m=1.0, refine=refine)
+        rows += _open3d_rows(reg, target, source, T_ref, repeat)
+    return rows
+
+
+def _open3d_rows(
+    reg: CloudRegistration, target: Array, source: Array, T_ref: Array, repeat: int
+) -> list[tuple[str, float, float, float, float]]:
+    """Each Open3D method of reg from identity, and FPFH + RANSAC from far off."""
+    fine = " + fine gicp" if reg.refine else ""
     t0 = time.perf_counter()
     P, S = reg.prepare(target), reg.prepare(source)
+    if reg.refine:
+        P.fine, S.fine  # noqa: B018 - the fine stage's clouds, cached like the normals
     prep_ms = 1e3 * (time.perf_counter() - t0) / 2.0
+    rows = []
     for method in RegistrationMethod:
         T, ms = _timed(lambda m=method: reg.register(P, S, None, m).T_target_source, repeat)
-        rows.append((f"open3d {method.value} from identity", *_errors(T_ref, T), ms, prep_ms))
+        rows.append((f"open3d {method.value}{fine} from identity", *_errors(T_ref, T), ms, prep_ms))
 
     T_off = se3_exp([0.0, 0.0, np.deg2rad(120.0), 8.0, -5.0, 0.5])
     S_off = reg.prepare(source @ T_off[:3, :3].T + T_off[:3, 3])
-    S_off.fpfh  # noqa: B018 - features are per-cloud preparation, cached like the normals
-    P.fpfh  # noqa: B018
+    S_off.fpfh, P.fpfh  # noqa: B018 - per-cloud preparation, cached like the normals
+    if reg.refine:
+        S_off.fine  # noqa: B018
     T, ms = _timed(lambda: reg.register_global(P, S_off).T_target_source @ T_off, repeat)
-    rows.append(("fpfh+ransac+p2plane, 120 deg / 9 m off", *_errors(T_ref, T), ms, prep_ms))
+    rows.append((f"fpfh+ransac+p2plane{fine}, 120 deg / 9 m off", *_errors(T_ref, T), ms, prep_ms))
     return rows
 
 
@@ -93,11 +109,11 @@ def print_part_a(rows: list[tuple[str, float, float, float, float]], voxel_m: fl
         f"(a) real pair {PAIR.name}, open3d voxel {voxel_m} m; target <= "
         f"{100 * TARGET_T_M:.0f} cm and <= {TARGET_R_DEG} deg"
     )
-    head = f"{'method':42s} {'t err [cm]':>10s} {'r err [deg]':>11s} {'target':>7s} "
+    head = f"{'method':52s} {'t err [cm]':>10s} {'r err [deg]':>11s} {'target':>7s} "
     print(head + f"{'ms/reg':>8s} {'ms prep/cloud':>13s}")
     for name, t_err, r_err, ms, prep in rows:
         ok = "yes" if t_err <= TARGET_T_M and r_err <= TARGET_R_DEG else "no"
-        print(f"{name:42s} {100 * t_err:10.2f} {r_err:11.3f} {ok:>7s} {ms:8.1f} {prep:13.1f}")
+        print(f"{name:52s} {100 * t_err:10.2f} {r_err:11.3f} {ok:>7s} {ms:8.1f} {prep:13.1f}")
 
 
 # a loop is false when its T_i_j disagrees with the ground truth beyond these

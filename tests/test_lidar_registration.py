@@ -2,6 +2,7 @@
 target 251370668.pcd, source 251371071.pcd: fast_gicp's gicp_test aligns source to target
 and compares with it)."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,11 +16,10 @@ from slam.lidar.registration import CloudRegistration, RegistrationMethod
 PAIR = Path(__file__).resolve().parent / "data" / "fast_gicp_pair"  # shipped, BSD-3
 
 # fast_gicp's own test allows 5 cm / 1 deg against its reference (a converged registration,
-# not ground truth). Ours agree to ~2 cm / ~0.25 deg; the issue's 2 cm / 0.2 deg is at the
-# reference's noise floor (voxel / normal / gate choices move the result by 1.5-3 cm and
-# 0.1-0.7 deg), so we assert the agreement these settings reproduce, with a little margin.
-T_TOL_M = 0.03
-R_TOL_DEG = 0.35
+# not ground truth). The coarse stage alone (0.25 m voxels) agrees to 2-3 cm / 0.23-0.27 deg;
+# the fine GICP stage on 0.1 m voxels to 1.8 cm / 0.11 deg, within the issue's 2 cm / 0.2 deg.
+T_TOL_M = 0.02
+R_TOL_DEG = 0.2
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def pair():
 
 @pytest.fixture(scope="module")
 def registration():
-    return CloudRegistration(voxel_size_m=0.25, max_correspondence_m=1.0)
+    return CloudRegistration(voxel_size_m=0.25, max_correspondence_m=1.0, refine=True)
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def test_local_registration_from_identity_recovers_reference(pair, registration,
     res = registration.register(P, S, None, method)
     t_err, r_err = errors(pair[2], res.T_target_source)
     assert t_err < T_TOL_M and r_err < R_TOL_DEG, (t_err, r_err)
-    assert res.converged and res.accepted
+    assert res.converged and res.accepted and res.method.endswith("+fine_gicp")
     assert res.fitness > 0.8 and res.overlap > 0.8 and res.inlier_rmse_m < 0.3
     assert res.covariance.shape == (6, 6)
     assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
@@ -84,6 +84,20 @@ def test_unrelated_clouds_are_rejected(pair, registration, prepared):
     far = registration.prepare(target + [30.0, 0.0, 0.0])
     res = registration.register(P, far)
     assert not res.accepted
+    assert not res.method.endswith("+fine_gicp")  # no fine stage spent on a hopeless match
+
+
+def test_fine_stage_keeps_the_coarse_estimate_when_it_finds_no_pairs(pair, registration):
+    """A fine cloud that does not match the coarse one (here: the source's shifted 100 m):
+    the fine stage finds no pairs within its gate, so the coarse result is kept."""
+    target, source, _ = pair
+    P = registration.prepare(target)
+    S = registration.prepare(source)
+    good = registration.register(P, S)
+    shifted = replace(S, raw_points=S.raw_points + [100.0, 0.0, 0.0])
+    res = registration.register(P, shifted)
+    assert res.accepted and res.method == "point_to_plane"
+    assert np.linalg.norm(res.T_target_source[:3, 3] - good.T_target_source[:3, 3]) < 0.05
 
 
 def test_bad_input_raises(registration, prepared):

@@ -8,8 +8,16 @@ Three ways to align a source cloud to a target (T_target_source):
 
 Each cloud is voxel-downsampled and gets normals, GICP covariances and FPFH features once
 (``prepare``; features lazily), so a cloud tested against many loop candidates pays that cost
-once. The result carries Open3D's fitness (inlier fraction of the source) and inlier RMSE,
-an overlap (fraction of the *target* with a source point within the gate, so a small source
+once. An optional final stage (``refine``) refines the transform by GICP on a finer cloud
+(module constants REFINE_*): the coarse voxels that make the search wide and cheap also cap
+its accuracy (on the real fast_gicp pair, 0.25-0.5 m voxels land 0.23-0.27 deg / 2-3 cm off
+the reference whatever the method; GICP on 0.1 m voxels with a 2-voxel gate 0.11 deg / 1.8
+cm). It is off by default: it costs ~4x the coarse match, and on the simulated loop it made
+the loop-closed trajectory no better (seed 0) or worse (seed 1), where keyframe odometry
+drift, not loop accuracy, sets the error (bench/lidar3d.py).
+
+The result carries Open3D's fitness (inlier fraction of the source) and inlier RMSE, an
+overlap (fraction of the *target* with a source point within the gate, so a small source
 sitting inside a big target does not pass as a good match), the seed 003 eq. (10) Hessian
 covariance in Pose3 order (slam.lidar.covariance, point-to-plane over the final pairs), and
 ``accepted`` = converged and all three thresholds met.
@@ -39,6 +47,15 @@ reg = o3d.pipelines.registration
 log = logging.getLogger(__name__)
 
 GICP_EPSILON = 1e-3
+# the fine stage (prepare_fine / CloudRegistration.register): voxel [m], gate in fine voxels,
+# neighbours per covariance (Segal et al. 2009, sec. III: the 20 nearest points) and their
+# search radius [m] (room for 20 on a sparse sweep's rings, where a 0.5 m ball holds one
+# ring, a line: on the real pair 0.5 m lands 0.36 deg off, 1-2 m 0.11), iterations
+REFINE_VOXEL_M = 0.1
+REFINE_GATE_VOXELS = 2.0
+REFINE_NEIGHBOURS = 20
+REFINE_RADIUS_M = 2.0
+REFINE_ITERATIONS = 30
 
 
 class RegistrationMethod(StrEnum):
@@ -48,12 +65,14 @@ class RegistrationMethod(StrEnum):
 
 @dataclass(frozen=True, eq=False)
 class PreparedCloud:
-    """A voxel-downsampled cloud with normals and GICP covariances (computed once) and
-    FPFH features (on first use). points: (N, 3) [m] in the cloud's own frame."""
+    """A voxel-downsampled cloud with normals and GICP covariances (computed once), FPFH
+    features and the fine stage's cloud (on first use). points: (N, 3) [m] in the cloud's
+    own frame; raw_points: the input points (M, 3) [m] the fine cloud is built from."""
 
     pcd: o3d.geometry.PointCloud
     voxel_size_m: float
     feature_radius_m: float = field(compare=False)
+    raw_points: FloatArray = field(compare=False, repr=False)
 
     @property
     def points(self) -> FloatArray:
@@ -76,6 +95,16 @@ class PreparedCloud:
             self.pcd, o3d.geometry.KDTreeSearchParamHybrid(self.feature_radius_m, 100)
         )
 
+    @cached_property
+    def fine(self) -> o3d.geometry.PointCloud:
+        """The raw points at REFINE_VOXEL_M with GICP plane covariances of each point's
+        REFINE_NEIGHBOURS nearest neighbours within REFINE_RADIUS_M (a count bounds the
+        patch where points are dense, the radius where they are not)."""
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.raw_points))
+        pcd = pcd.voxel_down_sample(REFINE_VOXEL_M)
+        search = o3d.geometry.KDTreeSearchParamHybrid(REFINE_RADIUS_M, REFINE_NEIGHBOURS)
+        return _with_plane_covariances(pcd, search)
+
 
 def prepare_cloud(
     points: ArrayLike, voxel_size_m: float, normal_radius_m: float | None = None
@@ -90,16 +119,23 @@ def prepare_cloud(
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd = pcd.voxel_down_sample(voxel_size_m)
     radius = 2.0 * voxel_size_m if normal_radius_m is None else normal_radius_m
-    search = o3d.geometry.KDTreeSearchParamHybrid(radius, 30)
+    pcd = _with_plane_covariances(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius, 30))
+    return PreparedCloud(pcd, voxel_size_m, 5.0 * voxel_size_m, pts)
+
+
+def _with_plane_covariances(
+    pcd: o3d.geometry.PointCloud, search: o3d.geometry.KDTreeSearchParamHybrid
+) -> o3d.geometry.PointCloud:
+    """Estimate normals with ``search`` and set GICP's surface model (Segal et al. 2009,
+    eq. 4): covariance diag(eps, 1, 1) in the frame of the local plane, i.e.
+    C = I - (1 - eps) n n^T; Open3D uses raw covariances as given, and raw ones of flat
+    patches are singular."""
     pcd.estimate_normals(search)
-    # GICP's surface model (Segal et al. 2009, eq. 4): covariance diag(eps, 1, 1) in the
-    # frame of the local plane, i.e. C = I - (1 - eps) n n^T; Open3D uses raw covariances
-    # as given, and raw ones of flat patches are singular.
     n = np.asarray(pcd.normals)
     pcd.covariances = o3d.utility.Matrix3dVector(
         np.eye(3) - (1.0 - GICP_EPSILON) * n[:, :, None] * n[:, None, :]
     )
-    return PreparedCloud(pcd, voxel_size_m, feature_radius_m=5.0 * voxel_size_m)
+    return pcd
 
 
 @dataclass(frozen=True)
@@ -107,7 +143,8 @@ class RegistrationResult:
     """T_target_source (4, 4); fitness = inlier fraction of the source; inlier_rmse_m [m];
     overlap = fraction of target points with an aligned source point within the gate;
     covariance (6, 6) in Pose3 order (T_true = T * Exp(xi)), the point-to-plane Hessian of
-    the final pairs for either method (infinite diagonal with < 6 pairs, never accepted);
+    the final pairs for either method (the fine stage's when it ran: method ends in
+    "+fine_gicp"; infinite diagonal with < 6 pairs, never accepted);
     converged = one more iteration moves < 0.1 voxel and < 0.1 deg; accepted = converged
     and fitness >= min_fitness, inlier_rmse_m <= max_rmse_m, overlap >= min_overlap."""
 
@@ -130,7 +167,8 @@ class CloudRegistration:
     min_fitness / max_rmse_m / min_overlap: acceptance thresholds; ransac_iterations /
     ransac_confidence: FPFH + RANSAC global step (gate 1.5 voxels); s2_min_m2: floor of
     the residual variance (slam.lidar.covariance.residual_variance); normal_radius_m:
-    the normals' (and GICP covariances') neighbourhood [m], default 2 voxels. A 32-beam
+    the normals' (and GICP covariances') neighbourhood [m], default 2 voxels; refine: run
+    the fine GICP stage (module docstring) on what the coarse thresholds may accept. A 32-beam
     sweep's rings lie metres apart on the ground, so a 1 m neighbourhood there holds one
     ring, a line, whose PCA normal is any direction across it: on the simulated loop, 1 m
     (2 x 0.5 m voxels) leaves loop registrations up to 1.3 deg off in roll, 2 m 0.1-0.4.
@@ -149,6 +187,7 @@ class CloudRegistration:
         ransac_confidence: float = 0.999,
         s2_min_m2: float = 0.0,
         normal_radius_m: float | None = None,
+        refine: bool = False,
     ) -> None:
         if not (voxel_size_m > 0 and max_correspondence_m > 0 and max_rmse_m > 0):
             raise ConfigError("voxel_size_m, max_correspondence_m, max_rmse_m must be > 0")
@@ -161,6 +200,7 @@ class CloudRegistration:
         if normal_radius_m is not None and not normal_radius_m > 0:
             raise ConfigError(f"normal_radius_m must be > 0, got {normal_radius_m}")
         self.normal_radius_m = normal_radius_m
+        self.refine = refine
         self.voxel_size_m = voxel_size_m
         self.max_correspondence_m = max_correspondence_m
         self.max_iterations = max_iterations
@@ -207,7 +247,42 @@ class CloudRegistration:
             and np.linalg.norm(dT[:3, 3]) < 0.1 * self.voxel_size_m
             and rotation_angle_rad(dT[:3, :3]) < np.deg2rad(0.1)
         )
-        return self._result(target, source, T, out, converged, method.value)
+        # the fine stage only for what the coarse thresholds may accept (it costs more)
+        promising = out.fitness >= self.min_fitness and out.inlier_rmse <= self.max_rmse_m
+        run_fine = self.refine and converged and promising
+        fine = self._refine(target, source, T) if run_fine else None
+        return self._result(target, source, T, out, converged, method.value, fine)
+
+    def _refine(
+        self, target: PreparedCloud, source: PreparedCloud, T: Array
+    ) -> tuple[Array, Correspondences] | None:
+        """The fine stage: GICP (Segal et al. 2009, eq. 2) on the fine clouds from T, gate
+        REFINE_GATE_VOXELS fine voxels; (T_fine, its pairs with the fine target normals),
+        or None when it found < 6 pairs or moved T beyond the coarse gate or 5 deg."""
+        tgt, src = target.fine, source.fine
+        out = reg.registration_generalized_icp(
+            src,
+            tgt,
+            REFINE_GATE_VOXELS * REFINE_VOXEL_M,
+            T,
+            reg.TransformationEstimationForGeneralizedICP(GICP_EPSILON),
+            reg.ICPConvergenceCriteria(1e-6, 1e-6, REFINE_ITERATIONS),
+        )
+        T_fine = np.array(out.transformation, dtype=np.float64)
+        pairs = np.asarray(out.correspondence_set, dtype=np.int64).reshape(-1, 2)
+        D = se3_between(T, T_fine)
+        if (
+            len(pairs) < 6
+            or np.linalg.norm(D[:3, 3]) > self.max_correspondence_m
+            or rotation_angle_rad(D[:3, :3]) > np.deg2rad(5.0)
+        ):
+            return None
+        corr = Correspondences(
+            np.asarray(src.points)[pairs[:, 0]],
+            np.asarray(tgt.points)[pairs[:, 1]],
+            np.asarray(tgt.normals)[pairs[:, 1]],
+        )
+        return T_fine, corr
 
     def register_global(
         self,
@@ -246,11 +321,20 @@ class CloudRegistration:
         out: o3d.pipelines.registration.RegistrationResult,
         converged: bool,
         method: str,
+        fine: tuple[Array, Correspondences] | None = None,
     ) -> RegistrationResult:
-        pairs = np.asarray(out.correspondence_set, dtype=np.int64).reshape(-1, 2)
-        corr = Correspondences(
-            source.points[pairs[:, 0]], target.points[pairs[:, 1]], target.normals[pairs[:, 1]]
-        )
+        """Thresholds on the coarse stage's pairs (what they were set for); T and the
+        covariance from the fine stage when it ran."""
+        if fine is not None:
+            T, corr = fine
+            method = f"{method}+fine_gicp"
+        else:
+            pairs = np.asarray(out.correspondence_set, dtype=np.int64).reshape(-1, 2)
+            corr = Correspondences(
+                source.points[pairs[:, 0]],
+                target.points[pairs[:, 1]],
+                target.normals[pairs[:, 1]],
+            )
         if len(corr) >= 6:
             cov = registration_covariance(corr, T, CostMetric.POINT_TO_PLANE, self.s2_min_m2)
         else:
