@@ -94,7 +94,7 @@ def test_fine_stage_keeps_the_coarse_estimate_when_it_finds_no_pairs(pair, regis
     P = registration.prepare(target)
     S = registration.prepare(source)
     good = registration.register(P, S)
-    shifted = replace(S, raw_points=S.raw_points + [100.0, 0.0, 0.0])
+    shifted = replace(S, raw_points=source + [100.0, 0.0, 0.0])
     res = registration.register(P, shifted)
     assert res.accepted and res.method == "point_to_plane"
     assert np.linalg.norm(res.T_target_source[:3, 3] - good.T_target_source[:3, 3]) < 0.05
@@ -129,3 +129,16 @@ def test_normal_radius_sets_the_neighbourhood():
 
     assert np.median(tilt_deg(1.0)) > 20.0
     assert np.percentile(tilt_deg(3.0), 90) < 1.0
+
+
+def test_by_default_no_fine_stage_runs_and_no_input_points_are_kept(pair):
+    """The default registration (the session's loop verifier) is the coarse one alone, and
+    a prepared cloud, which a keyframe keeps in the loop database, holds no input copy."""
+    target, source, T_ref = pair
+    coarse = CloudRegistration(voxel_size_m=0.25, max_correspondence_m=1.0)
+    P, S = coarse.prepare(target), coarse.prepare(source)
+    assert P.raw_points is None and S.raw_points is None
+    res = coarse.register(P, S)
+    assert res.accepted and res.method == "point_to_plane"
+    t_err, r_err = errors(T_ref, res.T_target_source)
+    assert t_err < 0.03 and r_err < 0.35  # the coarse stage's agreement (module comment)

@@ -67,12 +67,13 @@ class RegistrationMethod(StrEnum):
 class PreparedCloud:
     """A voxel-downsampled cloud with normals and GICP covariances (computed once), FPFH
     features and the fine stage's cloud (on first use). points: (N, 3) [m] in the cloud's
-    own frame; raw_points: the input points (M, 3) [m] the fine cloud is built from."""
+    own frame; raw_points: the input points (M, 3) [m] the fine cloud is built from, kept
+    only for a registration that refines (a keyframe's cloud stays in the loop database)."""
 
     pcd: o3d.geometry.PointCloud
     voxel_size_m: float
     feature_radius_m: float = field(compare=False)
-    raw_points: FloatArray = field(compare=False, repr=False)
+    raw_points: FloatArray | None = field(compare=False, repr=False)
 
     @property
     def points(self) -> FloatArray:
@@ -100,6 +101,8 @@ class PreparedCloud:
         """The raw points at REFINE_VOXEL_M with GICP plane covariances of each point's
         REFINE_NEIGHBOURS nearest neighbours within REFINE_RADIUS_M (a count bounds the
         patch where points are dense, the radius where they are not)."""
+        if self.raw_points is None:
+            raise ConfigError("this cloud was prepared without its points for the fine stage")
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.raw_points))
         pcd = pcd.voxel_down_sample(REFINE_VOXEL_M)
         search = o3d.geometry.KDTreeSearchParamHybrid(REFINE_RADIUS_M, REFINE_NEIGHBOURS)
@@ -107,10 +110,14 @@ class PreparedCloud:
 
 
 def prepare_cloud(
-    points: ArrayLike, voxel_size_m: float, normal_radius_m: float | None = None
+    points: ArrayLike,
+    voxel_size_m: float,
+    normal_radius_m: float | None = None,
+    keep_points: bool = False,
 ) -> PreparedCloud:
     """Downsample points (N, 3) [m] to voxel_size_m and estimate normals (radius
-    normal_radius_m, default 2 voxels, at most 30 neighbours) and GICP covariances."""
+    normal_radius_m, default 2 voxels, at most 30 neighbours) and GICP covariances;
+    keep_points: keep the input for PreparedCloud.fine."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 6:
         raise MatchError(f"cloud: expected (N >= 6, 3) points, got shape {pts.shape}")
@@ -120,7 +127,7 @@ def prepare_cloud(
     pcd = pcd.voxel_down_sample(voxel_size_m)
     radius = 2.0 * voxel_size_m if normal_radius_m is None else normal_radius_m
     pcd = _with_plane_covariances(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius, 30))
-    return PreparedCloud(pcd, voxel_size_m, 5.0 * voxel_size_m, pts)
+    return PreparedCloud(pcd, voxel_size_m, 5.0 * voxel_size_m, pts if keep_points else None)
 
 
 def _with_plane_covariances(
@@ -214,7 +221,7 @@ class CloudRegistration:
 
     def prepare(self, points: ArrayLike) -> PreparedCloud:
         """Downsample + normals + covariances once; reuse the result for every candidate."""
-        return prepare_cloud(points, self.voxel_size_m, self.normal_radius_m)
+        return prepare_cloud(points, self.voxel_size_m, self.normal_radius_m, self.refine)
 
     def register(
         self,
