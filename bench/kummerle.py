@@ -82,8 +82,9 @@ def print_table(name: str, summary: dict, score: dict) -> None:
             f">= {t['rtf']}x ({mark(rtf >= t['rtf'])})",
         ),
         (
-            "nodes / loop closures accepted (proposed)",
-            f"{summary['nodes']} / {summary['loops_accepted']} ({summary['loops_proposed']})",
+            "nodes / loop closures accepted (proposed), dropped at the end",
+            f"{summary['nodes']} / {summary['loops_accepted']} ({summary['loops_proposed']}), "
+            f"{summary['loops_dropped']}",
             "",
             "",
         ),

@@ -208,6 +208,10 @@ class LoopClosureConfig(_Model):
     global_linear_window_m: float = Field(3.0, gt=0, le=20.0)
     global_angular_window_deg: float = Field(20.0, gt=0, le=180.0)
     global_min_score: float = Field(0.55, gt=0, lt=1)
+    # at the final optimisation, every loop whose residual fails the compatibility gate is
+    # matched again by the correlative search (global_* window) around its measurement and
+    # dropped unless that confirms it (slam.loop_closure.LoopClosureSearch.reverify)
+    reverify_loops: bool = True
     # a keyframe's search runs this many steps (a gate check, a match) per scan, so its
     # cost is spread over the scans after it and no single reply waits for all of it;
     # 0 runs each search whole in its keyframe's call

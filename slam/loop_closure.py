@@ -21,6 +21,16 @@ nodes that closed no loop, an exhaustive correlative search in a fixed window ar
 estimate (slam.matching.correlative); its result is accepted on its own evidence (score,
 no ambiguity, refined match verified), not on compatibility with the drifted guess.
 
+Once every loop is in and the graph has settled (``reverify``; the session runs it before
+its final batch optimisation), a loop whose residual fails the chi2_3 gate of step 3
+contradicts the rest of the graph. A gated local match may have converged to an aliased
+minimum inside a wide gate (ACES: a corridor revisited after 12 minutes of drift, matched
+1.2 m off along it), which correlative loops found later contradict; a robust kernel then
+settles half-way between the two. Each loop in tension is matched again by the
+correlative search, in its window around the loop's own measurement: the loop stays if
+the exhaustive optimum is verified and compatible with it (the same D^2 gate), and
+leaves the graph otherwise.
+
 ``LoopClosureSearch.steps`` is the same search as a generator that yields after each
 costly step, so the session can spread it over the scans that follow its keyframe.
 ``NoLoopClosure`` has the same interface and never proposes anything.
@@ -42,7 +52,14 @@ from slam.config import LoopClosureConfig
 from slam.errors import ConfigError
 from slam.geometry import Array, between, rotation, to_gtsam
 from slam.matching.correlative import CorrelativeMatcher
-from slam.pose_graph import DEFAULT_LOOP_KERNEL, KernelKind, PoseGraph2D, RobustKernel
+from slam.pose_graph import (
+    DEFAULT_LOOP_KERNEL,
+    Edge,
+    EdgeKind,
+    KernelKind,
+    PoseGraph2D,
+    RobustKernel,
+)
 from slam.scan import Points2D
 from slam.stepwise import Steps, run_steps
 
@@ -63,6 +80,7 @@ __all__ = [
 ]
 
 ReferencePoints = Callable[[int], Points2D]
+NodePoints = Callable[[int], Points2D]
 Eligible = Callable[[int], bool]
 Candidate = tuple[int, Array, Array, float]
 
@@ -171,6 +189,16 @@ class NoLoopClosure(_StepwiseSearch):
         return LoopReport(0, 0, ())
         yield  # a generator with no steps
 
+    def reverify(
+        self,
+        graph: PoseGraph2D,
+        reference_points: ReferencePoints,
+        node_points: NodePoints,
+        matcher: Matcher,
+    ) -> list[Edge]:
+        """None: this closer adds no loops, so none can be in tension."""
+        return []
+
 
 @dataclass(frozen=True)
 class GlobalSearch:
@@ -202,6 +230,9 @@ class LoopClosureSearch(_StepwiseSearch):
     kernel: robust kernel of the loop factors.
     max_gate_checks: at most this many nodes are gated per search (their relative poses
         come from joint marginals, one per batch; ~5-20 ms at 2,000 nodes).
+    global_search: the correlative search beyond the gate; None: none.
+    reverify_window: the correlative window (linear, angular, min_score) that ``reverify``
+        searches around a loop in tension; None: loops are never re-verified.
     """
 
     def __init__(
@@ -216,6 +247,7 @@ class LoopClosureSearch(_StepwiseSearch):
         kernel: RobustKernel = DEFAULT_LOOP_KERNEL,
         max_gate_checks: int = 20,
         global_search: GlobalSearch | None = None,
+        reverify_window: GlobalSearch | None = None,
     ) -> None:
         if search_radius_m <= 0 or max_error_m <= 0:
             raise ConfigError("loop_closure: search_radius_m and max_error_m must be > 0")
@@ -238,6 +270,7 @@ class LoopClosureSearch(_StepwiseSearch):
         self.kernel = kernel
         self.max_gate_checks = int(max_gate_checks)
         self.global_search = global_search
+        self.reverify_window = reverify_window
         self._nodes_without_loop = 0
         self.chi2_candidate = float(chi2.ppf(candidate_confidence, 2))
         self.chi2_compatibility = float(chi2.ppf(compatibility_confidence, 3))
@@ -398,6 +431,42 @@ class LoopClosureSearch(_StepwiseSearch):
             yield
         return checks
 
+    def reverify(
+        self,
+        graph: PoseGraph2D,
+        reference_points: ReferencePoints,
+        node_points: NodePoints,
+        matcher: Matcher,
+    ) -> list[Edge]:
+        """The loops in tension that a correlative search does not confirm (module doc).
+
+        Call on a settled graph (every loop in, iterated or batch-optimised); remove the
+        returned loops with ``graph.remove_loops``. A loop is in tension when its residual's
+        D^2 at the estimate exceeds the compatibility gate chi2_3. reference_points(i): as
+        for ``search``; node_points(j): node j's scan in its own frame.
+        """
+        w = self.reverify_window
+        if w is None:
+            return []
+        correlative = CorrelativeMatcher(
+            matcher, w.linear_window_m, w.angular_window_rad, min_score=w.min_score
+        )
+        tension = [
+            (e, float(d2))
+            for e, d2 in zip(graph.edges, graph.edge_errors(), strict=True)
+            if e.kind is EdgeKind.loop and d2 > self.chi2_compatibility
+        ]
+        unconfirmed = []
+        for e, d2 in tension:
+            T, P = e.measurement, e.covariance
+            result = correlative.match(reference_points(e.i), node_points(e.j), T, P)
+            if self._verify(e.i, e.j, T, P, d2, result).outcome is not LoopOutcome.accepted:
+                unconfirmed.append(e)
+        log.info(
+            "re-verification: %d loops in tension, %d not confirmed", len(tension), len(unconfirmed)
+        )
+        return unconfirmed
+
     # ------------------------------------------------------------------ helpers
 
     def _reduced_translation_d2(self, T: Array, P: Array) -> float:
@@ -469,6 +538,14 @@ def make_loop_closer(config: LoopClosureConfig) -> LoopClosureSearch | NoLoopClo
     """The loop closer config describes; NoLoopClosure when disabled."""
     if not config.enabled:
         return NoLoopClosure()
+    window = GlobalSearch(
+        every_nodes=config.global_every_nodes,
+        radius_m=config.global_radius_m,
+        max_candidates=config.global_max_candidates,
+        linear_window_m=config.global_linear_window_m,
+        angular_window_rad=float(np.deg2rad(config.global_angular_window_deg)),
+        min_score=config.global_min_score,
+    )
     return LoopClosureSearch(
         search_radius_m=config.search_radius_m,
         candidate_confidence=config.candidate_confidence,
@@ -478,16 +555,8 @@ def make_loop_closer(config: LoopClosureConfig) -> LoopClosureSearch | NoLoopClo
         min_inliers=config.min_inliers,
         max_error_m=config.max_error_m,
         kernel=RobustKernel(KernelKind(config.robust_kernel), config.robust_k),
-        global_search=None
-        if config.global_every_nodes == 0
-        else GlobalSearch(
-            every_nodes=config.global_every_nodes,
-            radius_m=config.global_radius_m,
-            max_candidates=config.global_max_candidates,
-            linear_window_m=config.global_linear_window_m,
-            angular_window_rad=float(np.deg2rad(config.global_angular_window_deg)),
-            min_score=config.global_min_score,
-        ),
+        global_search=None if config.global_every_nodes == 0 else window,
+        reverify_window=window if config.reverify_loops else None,
     )
 
 

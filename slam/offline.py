@@ -34,6 +34,7 @@ class RunSummary:
     loops_proposed: int
     loops_verified: int
     loops_accepted: int
+    loops_dropped: int
     data_duration_s: float
     wall_time_s: float
     real_time_factor: float
@@ -69,6 +70,7 @@ def run_records(
         loops_proposed=s.loops_proposed,
         loops_verified=s.loops_verified,
         loops_accepted=s.loops_accepted,
+        loops_dropped=s.loops_dropped,
         data_duration_s=duration,
         wall_time_s=wall,
         real_time_factor=duration / wall if wall > 0 else float("inf"),

@@ -21,6 +21,7 @@ Usage::
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import gtsam
@@ -103,6 +104,10 @@ class PoseGraph2D(PoseGraphBase):
     def _extract(self, values: gtsam.Values) -> Array:
         arr = gtsam.utilities.extractPose2(values) if values.size() else np.zeros((0, 3))
         return np.asarray(arr, dtype=np.float64).reshape(-1, 3)
+
+    def remove_loops(self, loops: Sequence[Edge]) -> None:
+        super().remove_loops(loops)
+        self._edge_arrays = None  # keyed on the edge count, which may come back
 
     def edge_errors(self) -> Array:
         """Squared Mahalanobis distance r^T Sigma^-1 r (E,) of every edge (``edges`` order).

@@ -193,6 +193,7 @@ class PoseGraphBase:
         self._updates_since_loops = 0
         # everything ever added, for batch optimisation and errors
         self._factors = gtsam.NonlinearFactorGraph()
+        self._factor_edges: list[Edge | None] = []  # per factor: its edge, None for a prior
         self._edges: list[Edge] = []
         self._priors: dict[int, Array] = {}
         self._nodes: list[int] = []
@@ -230,6 +231,7 @@ class PoseGraphBase:
             )
             self._pending.factors.add(factor)
             self._factors.add(factor)
+            self._factor_edges.append(None)
             self._pending.priors.append(node_id)
             self._priors[node_id] = cov
 
@@ -287,8 +289,38 @@ class PoseGraphBase:
             self._pending.factors.add(factor)
             self._pending.edges.append((int(i), int(j)))
         self._factors.add(factor)
+        self._factor_edges.append(edge)
         self._edges.append(edge)
         return edge
+
+    def remove_loops(self, loops: Sequence[Edge]) -> None:
+        """Take these loop edges out of the graph (loops found wrong afterwards).
+
+        Held and pending factors go in first (``update(flush=True)``); the iSAM2 is then
+        rebuilt from the remaining factors at the current estimate (one batch elimination,
+        as after ``optimize_batch``). Only loops: every node keeps its odometry, so the
+        graph stays anchored. Raises GraphError for an edge that is not a loop of this graph.
+        """
+        drop = set(loops)  # an Edge compares by identity
+        present = set(self._edges)
+        for e in drop:
+            if e not in present or e.kind is not EdgeKind.loop:
+                raise GraphError(
+                    f"remove_loops: {e.kind.value} edge {e.i}->{e.j} is not a loop here"
+                )
+        if not drop:
+            return
+        self.update(flush=True)
+        estimate = self._values()
+        factors = gtsam.NonlinearFactorGraph()
+        owners: list[Edge | None] = []
+        for k, owner in enumerate(self._factor_edges):
+            if owner not in drop:
+                factors.add(self._factors.at(k))
+                owners.append(owner)
+        self._factors, self._factor_edges = factors, owners
+        self._edges = [e for e in self._edges if e not in drop]
+        self._rebuild(estimate)
 
     # ---------------------------------------------------------------- solving
 
@@ -346,16 +378,19 @@ class PoseGraphBase:
         params.setRelativeErrorTol(1e-6)
         params.setAbsoluteErrorTol(1e-9)
         result = gtsam.LevenbergMarquardtOptimizer(self._factors, self._values(), params)
-        optimum = result.optimize()
-        self._isam = gtsam.ISAM2(self._params)
-        try:
-            self._isam.update(self._factors, optimum)
-        except RuntimeError as exc:
-            raise GraphError(f"rebuilding iSAM2 after the batch failed: {exc}") from exc
-        self._invalidate()
+        self._rebuild(result.optimize())
         error = float(self._factors.error(self._values()))
         log.info("batch optimisation: %d iterations, error %.6g", result.iterations(), error)
         return error
+
+    def _rebuild(self, values: gtsam.Values) -> None:
+        """A fresh iSAM2 holding every recorded factor, linearised at ``values``."""
+        self._isam = gtsam.ISAM2(self._params)
+        try:
+            self._isam.update(self._factors, values)
+        except RuntimeError as exc:
+            raise GraphError(f"rebuilding iSAM2 failed: {exc}") from exc
+        self._invalidate()
 
     def _check_anchored(self) -> None:
         """Every new node must reach a prior or an existing node through the new factors.

@@ -136,6 +136,7 @@ class SessionStats:
     loops_proposed: int = 0
     loops_verified: int = 0
     loops_accepted: int = 0
+    loops_dropped: int = 0  # accepted, then not confirmed by the final re-verification
 
 
 class Session:
@@ -365,6 +366,9 @@ class Session:
             self._loop_references.popitem(last=False)
         return cached.points
 
+    def _keyframe_points(self, node: int) -> Points2D:
+        return self._keyframes[node].points
+
     def _eligible_for_loop(self, node: int, candidate: int) -> bool:
         """Not one of the nodes the local map already ties the new node to."""
         kf_new, kf_c = self._keyframes[node], self._keyframes[candidate]
@@ -403,9 +407,21 @@ class Session:
     # ---------------------------------------------------------------------- results
     def optimize(self) -> tuple[LoopClosure, ...]:
         """Finish the pending loop searches, then a full batch Levenberg-Marquardt
-        re-optimisation of the whole graph; the loops those searches accepted."""
+        re-optimisation of the whole graph; the loops those searches accepted.
+
+        Before the batch, once every loop is in, the loops in tension are re-verified
+        (LoopClosureSearch.reverify); those not confirmed leave the graph.
+        """
         loops = self.finish_loop_searches()
+        dropped = self.loop_closer.reverify(
+            self.graph, self._loop_reference, self._keyframe_points, self.loop_matcher
+        )
+        if dropped:
+            self.graph.remove_loops(dropped)
+            self.stats.loops_dropped += len(dropped)
         self.graph.optimize_batch()
+        if dropped:
+            self._refresh_local_maps()
         return loops
 
     def trajectory(self, trajectory_id: int) -> tuple[Array, Array]:

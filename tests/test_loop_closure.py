@@ -13,6 +13,7 @@ from slam.config import LoopClosureConfig, MatcherConfig, MatcherMethod, Odometr
 from slam.errors import ConfigError, GraphError
 from slam.geometry import Array, between, compose, rotation
 from slam.loop_closure import (
+    GlobalSearch,
     LoopClosureSearch,
     LoopOutcome,
     LoopReport,
@@ -21,7 +22,7 @@ from slam.loop_closure import (
     make_loop_closer,
 )
 from slam.matching import make_matcher
-from slam.pose_graph import EdgeKind, KernelKind, PoseGraph2D, odometry_covariance
+from slam.pose_graph import EdgeKind, KernelKind, PoseGraph2D, RobustKernel, odometry_covariance
 from slam.scan import Points2D, RangeBearingNoise
 
 PRIOR = np.diag([1e-6, 1e-6, 1e-8])
@@ -52,6 +53,7 @@ class Run:
     graph: PoseGraph2D
     reports: dict[int, LoopReport]
     open_loop_end_error_m: float
+    scans: list[Points2D]
 
 
 def drive(
@@ -88,7 +90,7 @@ def drive(
         if reports[k].accepted:
             graph.update()
     end_error = float(np.hypot(*(dead_reckoning[:2] - gt[-1][:2])))
-    return Run(gt, graph, reports, end_error)
+    return Run(gt, graph, reports, end_error, scans)
 
 
 @pytest.fixture(scope="module")
@@ -151,6 +153,35 @@ def test_verified_and_accepted_follow_the_outcomes(pic_run: Run) -> None:
 
 
 # ------------------------------------------------------------------------- wrong places
+
+
+def test_reverify_drops_the_aliased_loops_and_keeps_the_true_ones() -> None:
+    # Three loops matched at a wrong place (j seen from the planted offset: 0.6 m, 0.3 m,
+    # 0.2 rad), consistent with each other and tight, pull the settled graph against the
+    # true loops. The correlative search around each finds the true alignment elsewhere;
+    # the true loops they strain are confirmed where they are.
+    run = drive(MatcherMethod.pic)
+    g, gt, scans = run.graph, run.gt, run.scans.__getitem__
+    true_loops = [e for e in g.edges if e.kind is EdgeKind.loop]
+    j = len(gt) - 4
+    wrong = [(i, j) for i in (2, 3, 4)]
+    for i, _ in wrong:
+        T = compose(between(gt[i], gt[j]), PLANTED_OFFSET)
+        g.add_loop(i, j, T, np.diag([1e-4, 1e-4, 1e-5]), RobustKernel(KernelKind.huber, 1.0))
+    g.optimize_batch()
+    search = LoopClosureSearch(skip_recent_nodes=10, reverify_window=GlobalSearch())
+    matcher = make_matcher(MatcherConfig(method=MatcherMethod.pic))
+    d2 = dict(zip(g.edges, g.edge_errors(), strict=True))
+    assert any(d2[e] > search.chi2_compatibility for e in true_loops)  # strained too
+
+    dropped = search.reverify(g, scans, scans, matcher)
+    assert sorted((e.i, e.j) for e in dropped) == wrong
+    g.remove_loops(dropped)
+    g.optimize_batch()
+    assert np.all(g.edge_errors() <= search.chi2_compatibility)
+    # nothing to re-verify without a window, nor for the do-nothing closer
+    assert LoopClosureSearch().reverify(g, scans, scans, matcher) == []
+    assert NoLoopClosure().reverify(g, scans, scans, matcher) == []
 
 
 def test_a_planted_wrong_candidate_is_rejected_by_the_compatibility_gate() -> None:
@@ -283,6 +314,10 @@ def test_make_loop_closer_reads_the_config() -> None:
     assert lc.search_radius_m == 3.0
     assert lc.kernel.kind is KernelKind.huber and lc.kernel.k == 2.0
     assert lc.chi2_compatibility == pytest.approx(chi2.ppf(0.999, 3))
+    assert lc.reverify_window is not None and lc.reverify_window.linear_window_m == 3.0
+    off = make_loop_closer(LoopClosureConfig(reverify_loops=False, global_every_nodes=0))
+    assert isinstance(off, LoopClosureSearch)
+    assert off.reverify_window is None and off.global_search is None
     with pytest.raises(ConfigError, match="confidence"):
         LoopClosureSearch(candidate_confidence=1.5)
 

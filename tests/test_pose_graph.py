@@ -333,6 +333,47 @@ def test_robust_kernel_limits_a_wrong_loop(rng: np.random.Generator) -> None:
     assert (cauchy_graph.edges[worst].i, cauchy_graph.edges[worst].j) == (8, 24)
 
 
+def test_removing_a_loop_gives_the_graph_built_without_it(rng: np.random.Generator) -> None:
+    gt = square(side_steps=8)
+    n = len(gt) - 1
+    odo = np.diag([0.02**2, 0.02**2, 0.005**2])
+    meas = [perturb(between(gt[k - 1], gt[k]), odo, rng) for k in range(1, n + 1)]
+    wrong = compose(between(gt[8], gt[24]), (2.0, -1.5, 0.6))
+
+    def build(with_wrong: bool) -> PoseGraph2D:
+        g = PoseGraph2D()
+        g.add_node(0, gt[0], PRIOR)
+        for k in range(1, n + 1):
+            g.add_node(k, compose(gt[0] if k == 1 else g.pose(k - 1), meas[k - 1]))
+            g.add_odometry(k - 1, k, meas[k - 1], odo)
+            g.update()
+        g.add_loop(0, n, between(gt[0], gt[n]), LOOP)
+        if with_wrong:
+            g.add_loop(8, 24, wrong, LOOP)
+        g.update()
+        g.optimize_batch()
+        return g
+
+    clean, g = build(False), build(True)
+    bad = [e for e in g.edges if (e.i, e.j) == (8, 24)]
+    g.remove_loops(bad)
+    assert [(e.i, e.j, e.kind) for e in g.edges] == [(e.i, e.j, e.kind) for e in clean.edges]
+    assert g.isam.getFactorsUnsafe().size() == g.factor_graph().size() == n + 2  # prior too
+    g.optimize_batch()
+    for k in range(n + 1):
+        assert_pose_close(g.pose(k), clean.pose(k), atol=1e-6)
+    np.testing.assert_allclose(g.edge_errors(), clean.edge_errors(), rtol=1e-5, atol=1e-8)
+    # the graph goes on incrementally after the removal
+    g.add_node(n + 1, compose(g.pose(n), meas[0]))
+    g.add_odometry(n, n + 1, meas[0], odo)
+    g.update()
+    assert g.edge_errors().shape == (len(g.edges),)
+    with pytest.raises(GraphError, match="odometry edge 0->1 is not a loop"):
+        g.remove_loops([g.edges[0]])
+    with pytest.raises(GraphError, match="loop edge 8->24 is not a loop here"):
+        g.remove_loops(bad)  # already removed
+
+
 def test_edge_errors_are_the_mahalanobis_distances_of_the_residuals() -> None:
     g, _ = loopy_graph()
     d2 = g.edge_errors()
