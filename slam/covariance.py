@@ -34,11 +34,12 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from slam.geometry import Array, rotation
-from slam.scan import Points2D
+from slam.scan import Points2D, compound_point
 
 FloatArray = NDArray[np.float64]
 
 
+@njit(cache=True)
 def _block_rotation(theta: float) -> Array:
     """A = blockdiag(R(theta), 1): d(params) = A xi for T = T_est * Exp(xi)."""
     c, s = np.cos(theta), np.sin(theta)
@@ -51,14 +52,21 @@ def params_to_tangent(cov_params: ArrayLike, theta: float) -> Array:
     cov_params: (3, 3) of the plain parameters in the reference frame; theta [rad] is
     the estimate's heading. Returns A^-1 cov A^-T, A = blockdiag(R(theta), 1).
     """
+    return _params_to_tangent(np.ascontiguousarray(cov_params, dtype=np.float64), float(theta))
+
+
+@njit(cache=True)
+def _params_to_tangent(cov_params: Array, theta: float) -> Array:
+    """params_to_tangent compiled: numba's 3x3 products call the BLAS numpy calls, the
+    same bits, without numpy's per-call overhead (every match converts one)."""
     A_inv = _block_rotation(-theta)
-    cov = A_inv @ np.asarray(cov_params, dtype=np.float64) @ A_inv.T
+    cov = A_inv @ cov_params @ A_inv.T
     return 0.5 * (cov + cov.T)
 
 
 def tangent_to_params(cov_tangent: ArrayLike, theta: float) -> Array:
     """Inverse of params_to_tangent: A cov_xi A^T."""
-    A = _block_rotation(theta)
+    A = _block_rotation(float(theta))
     cov = A @ np.asarray(cov_tangent, dtype=np.float64) @ A.T
     return 0.5 * (cov + cov.T)
 
@@ -156,8 +164,26 @@ def normal_equations_point(
     e_x, e_y: (N,) residuals [m]. Returns H (3, 3), g (3,), chi2.
     """
     shape = np.shape(e_x)
-    w = [np.broadcast_to(np.asarray(x, dtype=np.float64), shape) for x in (w_xx, w_xy, w_yy)]
+    w = [_per_pair(x, shape) for x in (w_xx, w_xy, w_yy)]
     return _normal_equations_point(u, v, *w, e_x, e_y)
+
+
+def _per_pair(w: FloatArray | float, shape: tuple[int, ...]) -> FloatArray:
+    """w as a float array of the residuals' shape (a scalar repeated)."""
+    w = np.asarray(w, dtype=np.float64)
+    return w if w.shape == shape else np.full(shape, w)
+
+
+@njit(cache=True, error_model="numpy")
+def unit_normal_equations(q: Array, n: FloatArray, a: FloatArray) -> tuple[Array, Array, float]:
+    """normal_equations_point for point-to-point pairs of unit weight (eq. 1 of seed 002)
+    at q: e_i = a_i - q (+) n_i for n, a (N, 2) [m], compounded here."""
+    H, g, chi2 = np.zeros((3, 3)), np.zeros(3), 0.0
+    c, s = np.cos(q[2]), np.sin(q[2])
+    for i in range(n.shape[0]):
+        c_x, c_y, u, v = compound_point(q, c, s, n[i, 0], n[i, 1])
+        chi2 += add_point_pair(H, g, u, v, 1.0, 0.0, 1.0, a[i, 0] - c_x, a[i, 1] - c_y)
+    return symmetrise_upper(H), g, chi2
 
 
 @njit(cache=True, error_model="numpy")
@@ -183,8 +209,7 @@ def normal_equations_line(
     n_x, n_y: (N,) unit normals; u, v: (N,) theta column of Jq_i [m]; w: (N,) or scalar
     weights 1/sigma_i^2 [1/m^2]; e: (N,) signed residuals [m] (add_line_pair).
     """
-    w = np.broadcast_to(np.asarray(w, dtype=np.float64), np.shape(e))
-    return _normal_equations_line(n_x, n_y, u, v, w, e)
+    return _normal_equations_line(n_x, n_y, u, v, _per_pair(w, np.shape(e)), e)
 
 
 def solve_step(H: Array, g: Array) -> Array:
@@ -221,11 +246,24 @@ def residual_variance(chi2: float, m: int, s2_min: float = 0.0) -> float:
 
 def hessian_covariance_params(H: Array, chi2: float, m: int, s2_min: float = 0.0) -> Array:
     """seed 003 eq. (10), scaled: P_qmin = s^2 [Jq^T P_e^-1 Jq]^-1 in (x, y, theta) params."""
+    s2 = residual_variance(chi2, m, s2_min)
+    try:
+        return _scaled_inverse(np.ascontiguousarray(H, dtype=np.float64), s2)
+    except np.linalg.LinAlgError:  # singular, or not finite (numba checks, numpy does not)
+        pass
     try:
         H_inv = np.linalg.inv(H)
     except np.linalg.LinAlgError:
         H_inv = np.linalg.pinv(H)
-    cov = residual_variance(chi2, m, s2_min) * H_inv
+    cov = s2 * H_inv
+    return 0.5 * (cov + cov.T)
+
+
+@njit(cache=True)
+def _scaled_inverse(H: Array, s2: float) -> Array:
+    """s2 H^-1, symmetrised; H^-1 as np.linalg.inv finds it (the same gesv on the
+    identity, the same bits) but compiled."""
+    cov = s2 * np.linalg.solve(H, np.eye(3))
     return 0.5 * (cov + cov.T)
 
 
@@ -236,7 +274,17 @@ def hessian_covariance(H: Array, chi2: float, m: int, theta: float, s2_min: floa
     chi2: sum of squared weighted residuals; m: number of scalar residuals; theta [rad]:
     heading of the estimate T_ref_new; s2_min: see residual_variance.
     """
-    return params_to_tangent(hessian_covariance_params(H, chi2, m, s2_min), theta)
+    try:  # the common case in one compiled call
+        H_c = np.ascontiguousarray(H, dtype=np.float64)
+        return _hessian_covariance(H_c, residual_variance(chi2, m, s2_min), float(theta))
+    except np.linalg.LinAlgError:
+        return params_to_tangent(hessian_covariance_params(H, chi2, m, s2_min), theta)
+
+
+@njit(cache=True)
+def _hessian_covariance(H: Array, s2: float, theta: float) -> Array:
+    """s2 H^-1 in Pose2 tangent order, compiled (raises LinAlgError where H is singular)."""
+    return _params_to_tangent(_scaled_inverse(H, s2), theta)
 
 
 # --- Censi's closed form ------------------------------------------------------------

@@ -15,6 +15,7 @@ from slam.covariance import (
     residual_variance,
     solve_step,
     tangent_to_params,
+    unit_normal_equations,
 )
 from slam.geometry import to_gtsam, wrap_angle
 from slam.matching.associate import compound
@@ -104,6 +105,26 @@ def test_normal_equations_point_match_dense_algebra() -> None:
     assert chi2 == pytest.approx(float(np.einsum("na,nab,nb->", e, W, e)), rel=1e-12)
 
 
+def test_unit_normal_equations_are_normal_equations_point_of_unit_weight() -> None:
+    """The compiled point-to-point form compounds q itself: the same bits as compound +
+    normal_equations_point(1, 0, 1)."""
+    rng = np.random.default_rng(10)
+    n, a = rng.normal(0.0, 4.0, (2, 150, 2))
+    q = np.array([0.2, -0.1, 0.4])
+    c, u, v = compound(q, n)
+    e = a - c
+    expected = normal_equations_point(u, v, 1.0, 0.0, 1.0, e[:, 0], e[:, 1])
+    H, g, chi2 = unit_normal_equations(q, n, a)
+    np.testing.assert_array_equal(H, expected[0])
+    np.testing.assert_array_equal(g, expected[1])
+    assert chi2 == expected[2]
+    # and they are the dense algebra of unit weight
+    J = np.zeros((150, 2, 3))
+    J[:, 0, 0] = J[:, 1, 1] = 1.0
+    J[:, 0, 2], J[:, 1, 2] = u, v
+    np.testing.assert_allclose(H, np.einsum("nai,naj->ij", J, J), rtol=1e-12)
+
+
 def test_normal_equations_line_match_dense_algebra() -> None:
     rng = np.random.default_rng(9)
     N = 40
@@ -152,6 +173,28 @@ def test_residual_variance_floor_and_hessian_covariance_frame() -> None:
     theta = 0.5
     cov = hessian_covariance(H, 20.0, 23, theta)
     np.testing.assert_allclose(cov, params_to_tangent(np.linalg.inv(H), theta))
+
+
+def test_hessian_covariance_has_the_bits_of_numpys_inverse_and_products() -> None:
+    """The compiled eq. (10) is s^2 np.linalg.inv(H), rotated with numpy's 3x3 products
+    (bit for bit with this machine's LAPACK and BLAS; asserted to rounding, which is what
+    the mathematics promises elsewhere); a singular H still gets the pseudo-inverse."""
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        H = _random_spd(rng, rng.uniform(0.1, 100.0, 3))
+        chi2, m, theta = rng.uniform(1.0, 500.0), int(rng.integers(10, 400)), rng.uniform(-4, 4)
+        s2 = residual_variance(chi2, m, 1.0)
+        cov = s2 * np.linalg.inv(H)
+        cov = 0.5 * (cov + cov.T)
+        tol = 1e-13 * np.abs(cov).max()
+        np.testing.assert_allclose(hessian_covariance_params(H, chi2, m, 1.0), cov, 0, tol)
+        c, s = np.cos(-theta), np.sin(-theta)
+        A_inv = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        cov = A_inv @ cov @ A_inv.T
+        expected = 0.5 * (cov + cov.T)
+        np.testing.assert_allclose(hessian_covariance(H, chi2, m, theta, 1.0), expected, 0, tol)
+    H = np.diag([0.0, 4.0, 2.0])  # a corridor
+    np.testing.assert_allclose(hessian_covariance_params(H, 3.0, 6), np.diag([0.0, 0.25, 0.5]))
 
 
 def test_solve_step_is_numpys_solve_and_falls_back_on_a_singular_hessian():

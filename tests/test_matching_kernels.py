@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from slam.matching.kernels import Grid, nearest_pairs
+from slam.matching.kernels import Grid, knn_bounded, nearest_pairs
 
 
 def _brute_force(xy: np.ndarray, points: np.ndarray, k: int, radius_m: float):
@@ -62,3 +62,24 @@ def test_nearest_pairs_are_the_same_whatever_the_hint() -> None:
         np.testing.assert_array_equal(i, expected_i)
         np.testing.assert_array_equal(j, idx_ref[expected_i, 0])
         np.testing.assert_array_equal(hint, idx_ref[:, 0])
+
+
+def test_knn_bounded_is_the_unbounded_query_whatever_the_guess() -> None:
+    """Any k distinct grid points per point bound the search: adjacent ones in array
+    order, random ones, far ones (and ties, duplicates, isolated points) all give the
+    brute-force k nearest with scipy's distances."""
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(-5.0, 5.0, (300, 2))
+    xy[:100] = np.round(xy[:100], 1)  # ties, some repeated points
+    xy[-3:] = [[40.0, 40.0], [-30.0, 35.0], [40.0, -20.0]]  # isolated: k-th nearest far
+    M, k = len(xy), 9
+    d_ref, idx_ref = _brute_force(xy, xy, k, np.inf)
+    grid = Grid.build(xy).arrays
+    first = np.clip(np.arange(M) - k // 2, 0, M - k)
+    adjacent = first[:, None] + np.arange(k)
+    random = np.array([rng.choice(M, k, replace=False) for _ in range(M)])
+    farthest = np.argsort(-np.linalg.norm(xy[:, None] - xy[None], axis=2), axis=1)[:, :k]
+    for guess in (adjacent, random, farthest, idx_ref):
+        d, idx = knn_bounded(grid, xy, np.ascontiguousarray(guess, dtype=np.intp))
+        np.testing.assert_array_equal(idx, idx_ref)
+        np.testing.assert_array_equal(d, Grid.build(xy).query(xy, k, np.inf)[0])

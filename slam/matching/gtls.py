@@ -68,6 +68,7 @@ from slam.matching.associate import (
 )
 from slam.matching.base import MatchResult, failed_result
 from slam.matching.icp import closed_form
+from slam.matching.kernels import knn_bounded
 from slam.matching.trimmed import (
     Associate,
     IntArray,
@@ -77,6 +78,7 @@ from slam.matching.trimmed import (
     isotropic_covariance,
     nearest_within,
     pair_distance_sq,
+    pairwise_sum,
     trim,
     trimmed_fit,
 )
@@ -107,12 +109,24 @@ def neighbourhood_covariances(
     m = min(neighbours, n - 1)
     if m < 1:
         return np.zeros((n, 3))
-    if beam_order:
-        start = np.clip(np.arange(n) - m // 2, 0, n - m - 1)
-        idx = start[:, None] + np.arange(m + 1)
-    else:
-        _, idx = reference_model(points).neighbours(xy, m + 1, np.inf)
-    return _scatter(xy, np.ascontiguousarray(idx), m)
+    idx = _adjacent(n, m)
+    if not beam_order:
+        # the M + 1 nearest (itself included), searched only as far as the adjacent lie
+        grid = reference_model(points).grid.arrays  # type: ignore[union-attr]
+        _, idx = knn_bounded(grid, xy, idx)
+    return _scatter(xy, idx, m)
+
+
+@njit(cache=True, error_model="numpy")
+def _adjacent(n: int, m: int) -> IntArray:
+    """(n, m + 1): each of n points in array order with its m adjacent ones, m // 2
+    before and the rest after (shifted inwards at the ends)."""
+    idx = np.empty((n, m + 1), np.intp)
+    for i in range(n):
+        first = min(max(i - m // 2, 0), n - m - 1)
+        for k in range(m + 1):
+            idx[i, k] = first + k
+    return idx
 
 
 @njit(cache=True, error_model="numpy")
@@ -136,39 +150,14 @@ def _scatter(xy: FloatArray, idx: IntArray, m: int) -> FloatArray:
             d_x[k], d_y[k] = xy[idx[i, k], 0] - mean_x, xy[idx[i, k], 1] - mean_y  # p_k - p_bar
         for k in range(K):
             prod[k] = d_x[k] * d_x[k]
-        out[i, 0] = _pairwise_sum(prod) / m
+        out[i, 0] = pairwise_sum(prod) / m
         for k in range(K):
             prod[k] = d_x[k] * d_y[k]
-        out[i, 1] = _pairwise_sum(prod) / m
+        out[i, 1] = pairwise_sum(prod) / m
         for k in range(K):
             prod[k] = d_y[k] * d_y[k]
-        out[i, 2] = _pairwise_sum(prod) / m
+        out[i, 2] = pairwise_sum(prod) / m
     return out
-
-
-@njit(cache=True, error_model="numpy")
-def _pairwise_sum(v: FloatArray) -> float:
-    """numpy's pairwise summation of v (n,): blocks of <= 128 in eight partial sums."""
-    n = v.shape[0]
-    if n > 128:
-        half = n // 2
-        half -= half % 8
-        return _pairwise_sum(v[:half]) + _pairwise_sum(v[half:])
-    if n < 8:
-        s = 0.0
-        for k in range(n):
-            s += v[k]
-        return s
-    r0, r1, r2, r3, r4, r5, r6, r7 = v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7]
-    i = 8
-    while i < n - n % 8:
-        r0, r1, r2, r3 = r0 + v[i], r1 + v[i + 1], r2 + v[i + 2], r3 + v[i + 3]
-        r4, r5, r6, r7 = r4 + v[i + 4], r5 + v[i + 5], r6 + v[i + 6], r7 + v[i + 7]
-        i += 8
-    s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    for k in range(i, n):
-        s += v[k]
-    return s
 
 
 def _covariances(points: Points2D, neighbours: int) -> FloatArray:
@@ -327,8 +316,8 @@ def _weighted_result(
     """MatchResult of a GTLS fit: eq. (10) on eq. (2)'s Hessian; error = Euclidean RMS."""
     m = int(fit.i.size)
     cov = hessian_covariance(H, chi2, 2 * m, float(fit.q[2]), s2_min=1.0)
-    c, _, _ = compound(fit.q, x[fit.i])
-    rms = float(np.sqrt(np.mean(np.sum((y[fit.j] - c) ** 2, axis=1))))
+    c, _, _ = compound(fit.q, x)
+    rms = float(np.sqrt(pairwise_sum(pair_distance_sq(y, c, fit.i, fit.j)) / m))  # np.mean's bits
     return MatchResult(fit.q, cov, fit.converged, k, m, rms, method)
 
 

@@ -32,9 +32,9 @@ from numpy.typing import ArrayLike, NDArray
 from slam.covariance import (
     add_line_pair,
     hessian_covariance,
-    normal_equations_point,
     solve_step,
     symmetrise_upper,
+    unit_normal_equations,
 )
 from slam.geometry import Array, wrap_angle
 from slam.matching.associate import (
@@ -136,9 +136,7 @@ class PointToPointICP(_ICPBase):
                 q, converged = final, True
                 break
         # eq. (10) at the final estimate with isotropic unit weight
-        c, u, v = compound(q, n[i])
-        e = r[j] - c
-        H, _, chi2 = normal_equations_point(u, v, 1.0, 0.0, 1.0, e[:, 0], e[:, 1])
+        H, _, chi2 = unit_normal_equations(q, n[i], r[j])
         cov = hessian_covariance(H, chi2, 2 * i.size, float(q[2]))
         rms = float(np.sqrt(chi2 / i.size))
         return self._result(q, cov, converged, k, int(i.size), rms)

@@ -66,8 +66,7 @@ class Grid:
         closer than distance_upper_bound [m]; missing ones are (inf, M), as cKDTree.query.
         """
         points = np.ascontiguousarray(points, dtype=np.float64)
-        xy, origin, cell_m, cols, rows, start, order = self.arrays
-        return _query(xy, origin, cell_m, cols, rows, start, order, points, k, distance_upper_bound)
+        return knn(self.arrays, points, k, distance_upper_bound)
 
 
 # Grid's fields in order: xy, origin, cell_m, cols, rows, start, order
@@ -95,28 +94,39 @@ def knn(
 ) -> tuple[FloatArray, IntArray]:
     """Grid.query of points (N, 2) [m] (contiguous), callable from compiled code."""
     xy, origin, cell_m, cols, rows, start, order = grid
-    return _query(xy, origin, cell_m, cols, rows, start, order, points, k, radius_m)
-
-
-@njit(cache=True, error_model="numpy")
-def _query(
-    xy: FloatArray,
-    origin: FloatArray,
-    cell_m: float,
-    cols: int,
-    rows: int,
-    start: IntArray,
-    order: IntArray,
-    points: FloatArray,
-    k: int,
-    radius_m: float,
-) -> tuple[FloatArray, IntArray]:
-    """knn with the grid's fields one by one: Python dispatches that ~20 us faster than
-    a call with them in a tuple."""
     N, M = points.shape[0], xy.shape[0]
     d2, idx = np.full((N, k), np.inf), np.full((N, k), M, np.intp)
     reach = np.full(N, radius_m)
     _search(xy, origin, cell_m, cols, rows, start, order, points, radius_m, reach, d2, idx)
+    return np.sqrt(d2), idx
+
+
+@njit(cache=True, error_model="numpy")
+def knn_bounded(
+    grid: GridArrays, points: FloatArray, guess: IntArray
+) -> tuple[FloatArray, IntArray]:
+    """Grid.query(points, k, inf) of points (N, 2) [m] with k = guess.shape[1].
+
+    guess: (N, k) k distinct grid points per point, e.g. its neighbours in scan order.
+    The k nearest are no farther than the farthest guess: the search looks only as far,
+    and starts from k placeholders at that distance (index M, ranked after any real point
+    as near), so it inserts no farther point; the answer is the same whatever the guess.
+    """
+    xy, origin, cell_m, cols, rows, start, order = grid
+    N, k = guess.shape
+    d2, idx = np.full((N, k), np.inf), np.full((N, k), xy.shape[0], np.intp)
+    reach = np.full(N, np.inf)
+    for i in range(N):
+        far2 = 0.0
+        for s in range(k):
+            j = guess[i, s]
+            e2 = (xy[j, 0] - points[i, 0]) ** 2 + (xy[j, 1] - points[i, 1]) ** 2  # as _search
+            far2 = max(far2, e2) if not np.isnan(e2) else np.inf
+        if far2 < np.inf:
+            d2[i] = far2
+            # a rounding margin: every point as near as far2 lies in the cells scanned
+            reach[i] = np.sqrt(far2) * (1.0 + 1e-9) + 1e-12
+    _search(xy, origin, cell_m, cols, rows, start, order, points, np.inf, reach, d2, idx)
     return np.sqrt(d2), idx
 
 

@@ -30,6 +30,7 @@ from odometry guesses (Intel) the median is 4 iterations.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -37,7 +38,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from slam.covariance import hessian_covariance, normal_equations_point
+from slam.covariance import hessian_covariance, unit_normal_equations
 from slam.errors import ConfigError
 from slam.geometry import Array
 from slam.matching.associate import compound, nearest, validate_pose_inputs
@@ -79,7 +80,7 @@ def check_trim_fraction(trim_fraction: float) -> float:
 def trim(d2: FloatArray, fraction: float) -> IntArray:
     """Indices of the ceil(fraction * M) smallest of d2 (M,) [m^2] (seed 002, III-E)."""
     m = d2.shape[0]
-    keep = min(m, max(1, int(np.ceil(fraction * m))))
+    keep = min(m, max(1, math.ceil(fraction * m)))
     if keep >= m:
         return np.arange(m)
     return np.argpartition(d2, keep - 1)[:keep]
@@ -108,8 +109,7 @@ def trimmed_fit(
         i, j = i[keep], j[keep]
         if i.size < min_pairs:
             return TrimmedFit(q0, i, j, k, False, False)
-        q, d2 = _closed_form_fit(x, y, i, j)  # eq. (1) on the kept pairs, Arun's solution
-        mse = float(np.mean(d2))
+        q, mse = _closed_form_fit(x, y, i, j)  # eq. (1) on the kept pairs, Arun's solution
         if abs(mse_prev - mse) < mse_tolerance_m2:
             return TrimmedFit(q, i, j, k, True, True)
         mse_prev = mse
@@ -127,13 +127,38 @@ def pair_distance_sq(y: FloatArray, c: FloatArray, i: IntArray, j: IntArray) -> 
 
 
 @njit(cache=True, error_model="numpy")
-def _closed_form_fit(
-    x: FloatArray, y: FloatArray, i: IntArray, j: IntArray
-) -> tuple[Array, FloatArray]:
-    """Eq. (1)'s closed form q of the pairs (x_i, y_j) and their |y_j - q (+) x_i|^2."""
+def _closed_form_fit(x: FloatArray, y: FloatArray, i: IntArray, j: IntArray) -> tuple[Array, float]:
+    """Eq. (1)'s closed form q of the pairs (x_i, y_j) and their MSE [m^2] at q (the
+    bits of np.mean)."""
     q = closed_form(x[i], y[j])
     c, _, _ = compound(q, x)
-    return q, pair_distance_sq(y, c, i, j)
+    return q, pairwise_sum(pair_distance_sq(y, c, i, j)) / i.shape[0]
+
+
+@njit(cache=True, error_model="numpy")
+def pairwise_sum(v: FloatArray) -> float:
+    """v.sum() for v (n,) contiguous, compiled with numpy's bits: its pairwise summation,
+    blocks of <= 128 in eight partial sums."""
+    n = v.shape[0]
+    if n > 128:
+        half = n // 2
+        half -= half % 8
+        return pairwise_sum(v[:half]) + pairwise_sum(v[half:])
+    if n < 8:
+        s = 0.0
+        for k in range(n):
+            s += v[k]
+        return s
+    r0, r1, r2, r3, r4, r5, r6, r7 = v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7]
+    i = 8
+    while i < n - n % 8:
+        r0, r1, r2, r3 = r0 + v[i], r1 + v[i + 1], r2 + v[i + 2], r3 + v[i + 3]
+        r4, r5, r6, r7 = r4 + v[i + 4], r5 + v[i + 5], r6 + v[i + 6], r7 + v[i + 7]
+        i += 8
+    s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    for k in range(i, n):
+        s += v[k]
+    return s
 
 
 def trim_consistency(fraction: float) -> float:
@@ -156,9 +181,7 @@ def isotropic_covariance(
     The kept pairs are the closest ones, so their chi2 understates the noise; it is
     divided by trim_consistency(trim_fraction) before scaling (H^-1 s^2).
     """
-    c, u, v = compound(q, x)
-    e = y - c
-    H, _, chi2 = normal_equations_point(u, v, 1.0, 0.0, 1.0, e[:, 0], e[:, 1])
+    H, _, chi2 = unit_normal_equations(q, x, y)
     chi2_noise = chi2 / trim_consistency(trim_fraction)
     cov = hessian_covariance(H, chi2_noise, 2 * x.shape[0], float(q[2]))
     return cov, float(np.sqrt(chi2 / x.shape[0]))
@@ -176,7 +199,7 @@ def nearest_within(
     hint: list[IntArray] = []  # each point's last partner (associate.nearest)
 
     def associate(c: FloatArray) -> tuple[IntArray, IntArray]:
-        if last and float(np.max(np.abs(c - last[0][0]))) <= requery_m:
+        if last and _largest_move_m(c, last[0][0]) <= requery_m:
             return last[0][1], last[0][2]
         if not hint:
             hint.append(np.full(len(c), len(reference), np.intp))
@@ -185,6 +208,20 @@ def nearest_within(
         return i, j
 
     return associate
+
+
+@njit(cache=True, error_model="numpy")
+def _largest_move_m(c: FloatArray, c_last: FloatArray) -> float:
+    """max |c - c_last| over the coordinates of c, c_last (N, 2) [m], NaN if any is NaN
+    (np.max's answer, compiled)."""
+    largest = 0.0
+    for i in range(c.shape[0]):
+        for a in range(2):
+            move = abs(c[i, a] - c_last[i, a])
+            if np.isnan(move):
+                return np.nan
+            largest = max(largest, move)
+    return largest
 
 
 class TrimmedICP:
