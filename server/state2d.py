@@ -80,7 +80,8 @@ class MapState2D(MapState[ScanIn, LaserScan, ScanUpdate]):
     # ----------------------------------------------------------------- results
     def counts(self) -> Counts:
         st = self.session.stats
-        return Counts(st.nodes, st.scans, st.loops_accepted, len(self.session.graph.edges))
+        loops = st.loops_accepted - st.loops_dropped  # those in the graph
+        return Counts(st.nodes, st.scans, loops, len(self.session.graph.edges))
 
     def poses(self) -> MapPoses:
         out = []

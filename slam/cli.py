@@ -67,7 +67,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     s = summary
     print(
         f"{s.scans} scans, {s.nodes} nodes, loop closures {s.loops_accepted} accepted of "
-        f"{s.loops_proposed} proposed; {s.wall_time_s:.1f} s for {s.data_duration_s:.0f} s "
+        f"{s.loops_proposed} proposed, {s.loops_dropped} of them dropped by the final "
+        f"re-verification; {s.wall_time_s:.1f} s for {s.data_duration_s:.0f} s "
         f"of data (real-time factor {s.real_time_factor:.1f}x)"
     )
     for name, path in paths.items():

@@ -53,6 +53,8 @@ def test_a_restart_restores_every_map_exactly(stored):
         after = _snapshot(c)
         assert c.get("/maps/empty").json()["scans"] == 0
     assert after == before  # poses, graph, map image: bit for bit
+    loop_edges = sum(e["kind"] == "loop" for e in after["graph"]["edges"])
+    assert after["info"]["loop_closures"] == loop_edges  # those the final checks kept
     print(f"restore of 320 scans (2 maps): {restore_s:.2f} s")
 
 
