@@ -8,14 +8,21 @@ from synthetic import room_pose, room_world, simulate_scan, tangent_error
 
 from slam.errors import MatchError
 from slam.geometry import between, compose, inverse, transform_points
+from slam.matching.associate import reference_model
 from slam.matching.icp import PointToPointICP
 from slam.matching.ida import MbICPIDAMatcher, helix_distance, ida_filter, ida_select
-from slam.matching.mbicp import MbICPMatcher, metric_distance_sq, metric_step
+from slam.matching.mbicp import (
+    MbICPMatcher,
+    euclidean_reach_m,
+    metric_closest,
+    metric_distance_sq,
+    metric_step,
+)
 from slam.scan import Points2D
 
 WORLD = room_world()
 L_M = 3.0
-P_INIT = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])  # not used by MbICP
+P_INIT = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])  # Br = max_correspondence_m
 T_REF_NEW = np.array([0.15, -0.1, np.deg2rad(4.0)])
 
 
@@ -61,6 +68,49 @@ def test_metric_least_squares_recovers_exact_pairs() -> None:
     for _ in range(30):
         q = compose(metric_step(a, transform_points(q, n), L_M), q)
     np.testing.assert_allclose(q, T, atol=1e-9)
+
+
+@pytest.mark.parametrize("bound_m", [0.3, 1.5, 4.0])
+def test_metric_closest_is_the_exact_closest_point_rule(bound_m: float) -> None:
+    """Eq. (1): the grid search returns, for every c_i, the reference point of least
+    d_ap over all of them, wherever that is within the bound (also when Br >= L)."""
+    rng = np.random.default_rng(3)
+    ref = Points2D(rng.uniform(-12, 12, (300, 2)), np.tile(np.eye(2) * 1e-4, (300, 1, 1)))
+    c = rng.uniform(-14, 14, (400, 2))
+    grid = reference_model(ref).grid.arrays  # type: ignore[union-attr]
+    i, a, d2 = metric_closest(grid, c, bound_m, L_M)
+    D2 = metric_distance_sq(ref.xy[None, :, :], c[:, None, :], L_M)
+    best = D2.min(axis=1)
+    np.testing.assert_array_equal(i, np.flatnonzero(best <= bound_m**2))
+    np.testing.assert_allclose(d2, best[i], rtol=1e-12)
+    np.testing.assert_array_equal(a, ref.xy[D2[i].argmin(axis=1)])
+
+
+def test_euclidean_reach_bounds_the_metric_ball() -> None:
+    """No point within d_ap <= B of c lies farther than euclidean_reach_m from it."""
+    rng = np.random.default_rng(4)
+    for rho_c, B in [(0.0, 0.5), (5.0, 0.5), (20.0, 1.8), (8.0, 2.9)]:
+        c = np.array([rho_c, 0.0])
+        r = c + rng.uniform(-40, 40, (200000, 2))
+        inside = metric_distance_sq(r, np.tile(c, (len(r), 1)), L_M) <= B * B
+        far = float(np.max(np.linalg.norm(r[inside] - c, axis=1), initial=0.0))
+        assert far <= euclidean_reach_m(rho_c, B, L_M)
+    assert euclidean_reach_m(3.0, L_M, L_M) == np.inf
+
+
+def test_association_bound_admits_the_initial_error() -> None:
+    """Br = max(max_correspondence_m, sqrt(tr(W P_init))): to first order in theta a
+    point and its copy displaced by q are ||q|| apart (eq. 6), however far the point, so
+    Br admits the true partners of the initial error where a Euclidean bound does not."""
+    m = MbICPMatcher(max_correspondence_m=0.1)
+    assert MbICPMatcher(max_correspondence_m=0.5).association_bound_m(P_INIT) == 0.5
+    P = np.diag([0.05**2, 0.05**2, np.deg2rad(5.0) ** 2])
+    bound_m = m.association_bound_m(P)
+    assert bound_m == pytest.approx(np.sqrt(0.005 + L_M**2 * P[2, 2]))
+    n = np.array([[20.0, 1.0], [8.0, -3.0], [2.0, 2.0]])
+    c = transform_points(np.sqrt(np.diag(P)) * [1, -1, 1], n)  # a 1-sigma displacement
+    assert np.all(np.sqrt(metric_distance_sq(c, n, L_M)) <= 1.02 * bound_m)
+    assert np.all(np.linalg.norm(c - n, axis=1)[:2] > 2.5 * bound_m)  # Euclidean: far
 
 
 def test_helix_distance_matches_a_brute_force_minimum() -> None:

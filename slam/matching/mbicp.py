@@ -16,11 +16,15 @@ L^2) of a radial one: far points may move a lot under a small rotation.
 
 Each iteration k (seed 000, section I, steps 1-2):
 
-1. c_i = q_k (+) n_i; each c_i's closest reference point r_j under d_ap (eq. 1),
-   among its `candidates` Euclidean nearest (a neighbour grid query; d_ap <= |delta|,
-   so the search reaches max_correspondence_m * sqrt(1 + rho_max^2 / L^2); the
-   candidates are re-ranked, not searched again, until some c_i moved requery_m);
-   pairs with d_ap > max_correspondence_m are dropped (the authors' Br).
+1. c_i = q_k (+) n_i; each c_i's closest reference point r_j under d_ap (eq. 1), over
+   every reference point within the bound Br (`metric_closest`: the grid cells that can
+   hold a point with d_ap <= Br are scanned, so the rule is exact). Br is the larger of
+   max_correspondence_m and the RMS metric norm sqrt(tr(W P_init)), W = diag(1, 1, L^2),
+   of the initial error: to first order in theta, d_ap(p, q (+) p) = ||q|| at most (eq.
+   6) however far p is, so a bound below the initial error would shut out the true
+   partners of the far points. A rotation error
+   theta moves a point at range rho by d_ap ~ L theta rho / sqrt(rho^2 + L^2) < L theta,
+   so Br also acts as the authors' window of bearings (Bw), of about Br / L.
 2. Outliers: the trim_fraction of pairs with the largest d_ap are dropped (the
    authors' trimmed `filter`); the IDA matcher (slam.matching.ida) replaces this step.
 3. q_min = argmin sum_i d_ap(r_j, q (+) c_i)^2 with q (+) c ~ c + (x - theta c_y,
@@ -29,9 +33,9 @@ Each iteration k (seed 000, section I, steps 1-2):
 
 As in seed 000's experiments this is the standard MbICP: the refinements of the MbICP
 paper (projection filter, interpolation between reference points) are left out. The
-candidates come from a neighbour search instead of the authors' window of bearings (Bw), so
-the reference may be any point set (a local map too); convergence is associate.Settling
-instead of the authors' two consecutive small steps; P_init is not used.
+closest point is searched among all reference points, not within the authors' window of
+bearings, so the reference may be any point set (a local map too); convergence is
+associate.Settling (seed 000 IV-A: settle_iterations consecutive small steps).
 
 Covariance: seed 003 eq. (10) applied to this cost, s^2 (Jq^T M Jq)^-1 with the metric
 weights M(r_j) and s^2 = chi2 / (2N - 3) its residual variance (covariance.
@@ -58,7 +62,7 @@ from slam.covariance import (
 from slam.geometry import Array, compose, wrap_angle
 from slam.matching.associate import Settling, compound, reference_model, validate_pose_inputs
 from slam.matching.base import MatchResult, failed_result
-from slam.matching.kernels import GridArrays, knn
+from slam.matching.kernels import GridArrays
 from slam.scan import Points2D
 
 FloatArray = NDArray[np.float64]
@@ -131,11 +135,9 @@ def metric_step(r: FloatArray, c: FloatArray, L_m: float) -> Array:
 class MbICPMatcher:
     """Metric-based ICP (see the module doc).
 
-    L_m [m]: the length of the metric (eq. 6). max_correspondence_m [m]: the largest
-    d_ap of a pair. candidates: Euclidean nearest reference points ranked by d_ap per
-    new point. trim_fraction: share of the pairs with the largest d_ap dropped per
-    iteration (0 keeps all). requery_m [m]: the neighbours are queried again once some
-    c_i moved this far since the last query; until then its candidates are re-ranked.
+    L_m [m]: the length of the metric (eq. 6). max_correspondence_m [m]: the least
+    bound Br on the d_ap of a pair (see the module doc for the rest). trim_fraction:
+    share of the pairs with the largest d_ap dropped per iteration (0 keeps all).
     settle_iterations: consecutive steps below epsilon that end the match (Settling).
     """
 
@@ -150,9 +152,7 @@ class MbICPMatcher:
         epsilon_theta_rad: float = 1e-4,
         max_correspondence_m: float = 0.5,
         min_inliers: int = 30,
-        candidates: int = 4,
         trim_fraction: float = 0.05,
-        requery_m: float = 0.05,
         settle_iterations: int = 1,
     ) -> None:
         self.L_m = L_m
@@ -161,15 +161,19 @@ class MbICPMatcher:
         self.epsilon_theta_rad = epsilon_theta_rad
         self.max_correspondence_m = max_correspondence_m
         self.min_inliers = max(min_inliers, 3)
-        self.candidates = candidates
         self.trim_fraction = trim_fraction
-        self.requery_m = requery_m
         self.settle_iterations = settle_iterations
+
+    def association_bound_m(self, P_init: Array) -> float:
+        """Br [m]: max(max_correspondence_m, sqrt(tr(W P_init))), W = diag(1, 1, L^2)."""
+        rms_m = float(np.sqrt(max(P_init[0, 0] + P_init[1, 1] + self.L_m**2 * P_init[2, 2], 0.0)))
+        return max(self.max_correspondence_m, rms_m)
 
     def match(
         self, reference: Points2D, new: Points2D, T_init: ArrayLike, P_init: ArrayLike
     ) -> MatchResult:
-        """Align ``new`` to ``reference`` from T_init (x, y, theta); P_init is not used.
+        """Align ``new`` to ``reference`` from T_init (x, y, theta); P_init (GTSAM Pose2
+        tangent order) only sets the association bound (association_bound_m).
 
         Returns converged=False with T_init and P_init when fewer than min_inliers
         pairs remain; converged=False with the last estimate after max_iterations.
@@ -177,33 +181,16 @@ class MbICPMatcher:
         T_init, P_init = validate_pose_inputs(T_init, P_init)
         if len(reference) < 3 or len(new) < 3:
             return failed_result(self.name, T_init, P_init, 0, 0)
-        r, n = reference.xy, new.xy
-        ref = reference_model(reference)
-        rho_max = float(np.sqrt(np.max(np.sum(r * r, axis=1))))
-        reach_m = self.max_correspondence_m * np.sqrt(1.0 + rho_max**2 / self.L_m**2)
-        K = min(self.candidates, len(reference))
+        n = new.xy
+        grid = reference_model(reference).grid.arrays  # type: ignore[union-attr]
+        bound_m = self.association_bound_m(P_init)
         q = T_init.copy()
         q[2] = wrap_angle(q[2])
-        grid = ref.grid.arrays  # type: ignore[union-attr]
-        # the last query: where the c_i were, their candidates and which are missing
-        c_query = np.full_like(n, np.inf)
-        idx, miss = np.empty((0, K), np.intp), np.empty((0, K), np.bool_)
         converged = False
         settle = Settling.of(self)
         for k in range(1, self.max_iterations + 1):
-            c, c_query, idx, miss, i, a, d2 = _metric_iteration(
-                grid,
-                ref.xy_pad,
-                n,
-                q,
-                c_query,
-                idx,
-                miss,
-                reach_m,
-                self.requery_m**2,
-                self.L_m,
-                self.max_correspondence_m,
-            )
+            c, _, _ = compound(q, n)  # c_i = q_k (+) n_i
+            i, a, d2 = metric_closest(grid, c, bound_m, self.L_m)
             i, a, q_min = self._select(a, n[i], c[i], i, d2, q)
             if i.size < self.min_inliers:
                 return failed_result(self.name, T_init, P_init, k, int(i.size))
@@ -248,63 +235,58 @@ class MbICPMatcher:
 
 
 @njit(cache=True, error_model="numpy")
-def _metric_iteration(
-    grid: GridArrays,
-    r_pad: FloatArray,
-    n: FloatArray,
-    q: Array,
-    c_query: FloatArray,
-    idx: IntArray,
-    miss: NDArray[np.bool_],
-    reach_m: float,
-    requery_m2: float,
-    L_m: float,
-    max_correspondence_m: float,
-) -> tuple[FloatArray, FloatArray, IntArray, NDArray[np.bool_], IntArray, FloatArray, FloatArray]:
-    """Step 1 at q: c_i = q (+) n_i; its candidates (the last query's, or queried again
-    within reach_m if some c_i moved more than sqrt(requery_m2) from c_query); their
-    d_ap-closest. Returns c, the query's (c_query, idx, miss) and _metric_associate's.
+def euclidean_reach_m(rho_c: float, bound_m: float, L_m: float) -> float:
+    """The largest |r - c| [m] of a point r with d_ap(r, c) <= bound_m, |c| = rho_c [m].
 
-    r_pad: (M + 1, 2) reference points and the padding row of a miss; idx, miss: (N, K).
+    d_ap^2 >= |delta|^2 L^2 / (|r|^2 + L^2) and |r| <= rho_c + |delta|, so |delta| is
+    within the positive root of (L^2 - B^2) t^2 - 2 B^2 rho_c t - B^2 (L^2 + rho_c^2);
+    unbounded (inf) when B >= L.
     """
-    c, _, _ = compound(q, n)
-    moved2 = 0.0  # max |c_i - c_query_i|^2, NaN if any is (then no query, as np.max)
-    for k in range(c.shape[0]):
-        d_x, d_y = c[k, 0] - c_query[k, 0], c[k, 1] - c_query[k, 1]
-        e2 = d_x * d_x + d_y * d_y
-        if e2 > moved2 or np.isnan(e2):
-            moved2 = e2
-        if np.isnan(moved2):
-            break
-    if moved2 > requery_m2 or idx.shape[0] == 0:
-        dist, idx = knn(grid, c, idx.shape[1], reach_m)
-        miss, c_query = np.isinf(dist), c
-    i, a, d2 = _metric_associate(r_pad, idx, miss, c, L_m, max_correspondence_m)
-    return c, c_query, idx, miss, i, a, d2
+    B2, L2 = bound_m * bound_m, L_m * L_m
+    if B2 >= L2:
+        return np.inf
+    return bound_m * (bound_m * rho_c + L_m * np.sqrt(L2 + rho_c * rho_c - B2)) / (L2 - B2)
 
 
 @njit(cache=True, error_model="numpy")
-def _metric_associate(
-    r_pad: FloatArray,
-    idx: IntArray,
-    miss: NDArray[np.bool_],
-    c: FloatArray,
-    L_m: float,
-    max_correspondence_m: float,
+def metric_closest(
+    grid: GridArrays, c: FloatArray, bound_m: float, L_m: float
 ) -> tuple[IntArray, FloatArray, FloatArray]:
-    """(i, a_i, d_ap^2): each c_i's d_ap-closest candidate a_i (eq. 1) within the bound."""
-    i, a, d2 = np.empty(c.shape[0], np.intp), np.empty((c.shape[0], 2)), np.empty(c.shape[0])
+    """(i, a_i, d_ap^2): each c_i's closest reference point a_i under d_ap (eq. 1), over
+    all grid points, where that is within bound_m [m]; ties go to the lower index.
+
+    c: (N, 2) new points in the reference frame [m]. Scans the cells within
+    euclidean_reach_m of c_i, which hold every point with d_ap <= bound_m.
+    """
+    xy, origin, cell_m, cols, rows, start, order = grid
+    N = c.shape[0]
+    i_out, a, d2 = np.empty(N, np.intp), np.empty((N, 2)), np.empty(N)
+    bound2 = bound_m * bound_m
     pairs = 0
-    for ic in range(c.shape[0]):
+    for ic in range(N):
+        c_x, c_y = c[ic, 0], c[ic, 1]
+        reach = euclidean_reach_m(np.hypot(c_x, c_y), bound_m, L_m)
+        a_lo, a_hi = _cell_span(c_x - origin[0], reach, cell_m, cols)
+        b_lo, b_hi = _cell_span(c_y - origin[1], reach, cell_m, rows)
         b, D2_b = -1, np.inf
-        for k in range(idx.shape[1]):
-            if not miss[ic, k]:
-                r = r_pad[idx[ic, k]]
-                D2 = metric_distance_sq_point(r[0], r[1], c[ic, 0], c[ic, 1], L_m)
-                if D2 < D2_b:
-                    b, D2_b = k, D2
-        if b >= 0 and D2_b <= max_correspondence_m**2:
-            i[pairs], d2[pairs] = ic, D2_b
-            a[pairs] = r_pad[idx[ic, b]]
+        for ca in range(a_lo, a_hi + 1):
+            for t in range(start[ca * rows + b_lo], start[ca * rows + b_hi + 1]):
+                j = order[t]
+                D2 = metric_distance_sq_point(xy[j, 0], xy[j, 1], c_x, c_y, L_m)
+                if D2 < D2_b or (D2 == D2_b and j < b):
+                    b, D2_b = j, D2
+        if b >= 0 and D2_b <= bound2:
+            i_out[pairs], d2[pairs] = ic, D2_b
+            a[pairs, 0], a[pairs, 1] = xy[b, 0], xy[b, 1]
             pairs += 1
-    return i[:pairs], a[:pairs], d2[:pairs]
+    return i_out[:pairs], a[:pairs], d2[:pairs]
+
+
+@njit(cache=True, error_model="numpy")
+def _cell_span(offset_m: float, reach_m: float, cell_m: float, cells: int) -> tuple[int, int]:
+    """The first and last cell (clamped to 0..cells - 1) within reach_m of offset_m [m]
+    along one axis of the grid; (1, 0), an empty span, when none is, or offset is NaN."""
+    lo, hi = (offset_m - reach_m) / cell_m, (offset_m + reach_m) / cell_m
+    if not (hi >= 0.0 and lo <= cells - 1):
+        return 1, 0
+    return int(max(lo, 0.0)), int(min(hi, cells - 1.0))

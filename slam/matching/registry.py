@@ -102,13 +102,10 @@ def _local(c: MatcherConfig, method: RefineMethod) -> Matcher:
         )
     mb = c.mbicp
     if method is RefineMethod.mbicp:
-        return MbICPMatcher(
-            L_m=mb.L_m, candidates=c.candidates, trim_fraction=mb.trim_fraction, **common
-        )
+        return MbICPMatcher(L_m=mb.L_m, trim_fraction=mb.trim_fraction, **common)
     if method is RefineMethod.mbicp_ida:
         return MbICPIDAMatcher(
             L_m=mb.L_m,
-            candidates=c.candidates,
             ida_max_reject_fraction=mb.ida_max_reject_fraction,
             ida_gate_factor=mb.ida_gate_factor,
             ida_min_gate_m=mb.ida_min_gate_m,
