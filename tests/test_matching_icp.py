@@ -15,6 +15,7 @@ from synthetic import (
 
 from slam.geometry import between, compose
 from slam.matching.associate import Settling
+from slam.matching.gtls import GTLSICP
 from slam.matching.icp import PointToLineICP, PointToPointICP
 from slam.scan import Points2D
 
@@ -134,16 +135,19 @@ def test_settling_needs_that_many_consecutive_small_steps(settle_iterations: int
     assert settled_at == (1 if settle_iterations == 1 else 3 + settle_iterations)
 
 
-def test_more_settle_iterations_never_end_a_match_earlier() -> None:
+@pytest.mark.parametrize(("matcher", "tol_deg"), [(PointToLineICP, 0.3), (GTLSICP, 0.5)])
+def test_more_settle_iterations_never_end_a_match_earlier(matcher, tol_deg) -> None:
+    """settle_iterations (seed 000 IV-A's rule) reaches the matcher's iterations (for
+    GTLS-ICP, its Gauss-Newton stage)."""
     rng = np.random.default_rng(4)
     T_world_ref = room_pose(rng)
     ref = simulate_scan(WORLD, T_world_ref, rng).to_points()
     new = simulate_scan(WORLD, compose(T_world_ref, T_REF_NEW), rng).to_points()
-    once = PointToLineICP(max_correspondence_m=1.0).match(ref, new, np.zeros(3), P_INIT)
-    five = PointToLineICP(max_correspondence_m=1.0, settle_iterations=5).match(
+    once = matcher(max_correspondence_m=1.0).match(ref, new, np.zeros(3), P_INIT)
+    five = matcher(max_correspondence_m=1.0, settle_iterations=5).match(
         ref, new, np.zeros(3), P_INIT
     )
     assert once.converged and five.converged
     assert five.iterations >= once.iterations + 4
     e = between(T_REF_NEW, five.T_ref_new)
-    assert np.hypot(e[0], e[1]) < 0.02 and abs(e[2]) < np.deg2rad(0.3)
+    assert np.hypot(e[0], e[1]) < 0.02 and abs(e[2]) < np.deg2rad(tol_deg)

@@ -304,19 +304,3 @@ def test_align_correspondences_rejects_bad_arrays() -> None:
         align_correspondences(np.full((5, 2), np.nan), x, covs, covs)
     with pytest.raises(MatchError, match="T_init"):
         align_correspondences(x, x, covs, covs, T_init=(0.0, np.inf, 0.0))
-
-
-def test_gtls_needs_settle_iterations_consecutive_small_steps() -> None:
-    """settle_iterations (seed 000 IV-A's rule) applies to the Gauss-Newton stage."""
-    rng = np.random.default_rng(4)
-    T_world_ref = room_pose(rng)
-    ref = simulate_scan(WORLD, T_world_ref, rng).to_points()
-    new = simulate_scan(WORLD, compose(T_world_ref, T_REF_NEW), rng).to_points()
-    once = GTLSICP(max_correspondence_m=1.0).match(ref, new, np.zeros(3), P_INIT)
-    five = GTLSICP(max_correspondence_m=1.0, settle_iterations=5).match(
-        ref, new, np.zeros(3), P_INIT
-    )
-    assert once.converged and five.converged
-    assert five.iterations >= once.iterations + 4
-    e = between(T_REF_NEW, five.T_ref_new)
-    assert np.hypot(e[0], e[1]) < 0.02 and abs(e[2]) < np.deg2rad(0.5)
