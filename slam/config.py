@@ -307,6 +307,10 @@ class LidarRegistrationConfig(_Model):
     min_overlap: float = Field(0.4, ge=0, le=1)
     ransac_iterations: int = Field(100_000, ge=1)
     ransac_confidence: float = Field(0.999, gt=0, lt=1)
+    # a fine GICP stage on 0.1 m voxels after a coarse match the thresholds may accept:
+    # within 2 cm / 0.2 deg on the real fast_gicp pair, at 1.5-4x the time; off, as it did
+    # not improve the loop-closed trajectory of the simulated loop (slam.lidar.registration)
+    refine: bool = False
 
 
 class ScanContextConfig(_Model):

@@ -8,10 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from slam.config import LidarConfig, LidarRegistrationConfig
 from slam.errors import ConfigError, MatchError
 from slam.geometry import rotation_angle_rad, se3_between, se3_exp
 from slam.io.reference_scans import read_fast_gicp_pair
 from slam.lidar.registration import CloudRegistration, RegistrationMethod
+from slam.lidar.session import make_registration
 
 PAIR = Path(__file__).resolve().parent / "data" / "fast_gicp_pair"  # shipped, BSD-3
 
@@ -142,3 +144,15 @@ def test_by_default_no_fine_stage_runs_and_no_input_points_are_kept(pair):
     assert res.accepted and res.method == "point_to_plane"
     t_err, r_err = errors(T_ref, res.T_target_source)
     assert t_err < 0.03 and r_err < 0.35  # the coarse stage's agreement (module comment)
+
+
+def test_the_session_verifier_with_refine_on_meets_2_cm_and_0_2_deg(pair):
+    """lidar.registration.refine turns the fine stage on in the session's loop verifier
+    (its own 0.5 m voxels and 2 m normals)."""
+    target, source, T_ref = pair
+    config = LidarConfig(registration=LidarRegistrationConfig(refine=True))
+    verifier = make_registration(config)
+    res = verifier.register(verifier.prepare(target), verifier.prepare(source))
+    assert res.accepted and res.method == "point_to_plane+fine_gicp"
+    t_err, r_err = errors(T_ref, res.T_target_source)
+    assert t_err < T_TOL_M and r_err < R_TOL_DEG, (t_err, r_err)

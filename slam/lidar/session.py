@@ -167,6 +167,7 @@ def make_registration(config: LidarConfig) -> CloudRegistration:
         min_overlap=r.min_overlap,
         ransac_iterations=r.ransac_iterations,
         ransac_confidence=r.ransac_confidence,
+        refine=r.refine,
     )
 
 
