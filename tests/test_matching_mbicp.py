@@ -73,17 +73,25 @@ def test_metric_least_squares_recovers_exact_pairs() -> None:
 @pytest.mark.parametrize("bound_m", [0.3, 1.5, 4.0])
 def test_metric_closest_is_the_exact_closest_point_rule(bound_m: float) -> None:
     """Eq. (1): the grid search returns, for every c_i, the reference point of least
-    d_ap over all of them, wherever that is within the bound (also when Br >= L)."""
+    d_ap over all of them, wherever that is within the bound (also when Br >= L), and
+    the same pairs whatever the hint (none, random, or the last answer)."""
     rng = np.random.default_rng(3)
     ref = Points2D(rng.uniform(-12, 12, (300, 2)), np.tile(np.eye(2) * 1e-4, (300, 1, 1)))
     c = rng.uniform(-14, 14, (400, 2))
     grid = reference_model(ref).grid.arrays  # type: ignore[union-attr]
-    i, a, d2 = metric_closest(grid, c, bound_m, L_M)
+    hint = np.full(len(c), len(ref), np.intp)
+    i, j, d2 = metric_closest(grid, c, bound_m, L_M, hint)
     D2 = metric_distance_sq(ref.xy[None, :, :], c[:, None, :], L_M)
     best = D2.min(axis=1)
     np.testing.assert_array_equal(i, np.flatnonzero(best <= bound_m**2))
     np.testing.assert_allclose(d2, best[i], rtol=1e-12)
-    np.testing.assert_array_equal(a, ref.xy[D2[i].argmin(axis=1)])
+    np.testing.assert_array_equal(j, D2[i].argmin(axis=1))
+    np.testing.assert_array_equal(hint[i], j)  # updated to the closest
+    for guess in (hint, rng.integers(0, len(ref), len(c))):
+        again = metric_closest(grid, c + 1e-3, bound_m, L_M, guess)
+        fresh = metric_closest(grid, c + 1e-3, bound_m, L_M, np.full(len(c), len(ref), np.intp))
+        for x, y in zip(again, fresh, strict=True):
+            np.testing.assert_array_equal(x, y)
 
 
 def test_euclidean_reach_bounds_the_metric_ball() -> None:

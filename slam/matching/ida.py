@@ -91,14 +91,30 @@ def ida_select(
     """The associations kept (True) given their helix distances d (N,) [m] (step 3)."""
     if not d.size:
         return np.ones(0, dtype=bool)
-    median = float(np.partition(d, d.size // 2)[d.size // 2])  # the upper median
-    reject = d > max(gate_factor * median, min_gate_m)
+    keep = _gate(d, max_reject_fraction, gate_factor, min_gate_m)
+    if keep is not None:
+        return keep
+    # more than the cap qualify: keep the paper's bound, drop only the cap largest
     cap = int(max_reject_fraction * d.size)
-    if int(reject.sum()) > cap:  # keep the paper's bound: drop only the cap largest
-        reject = np.zeros(d.size, dtype=bool)
-        if cap:
-            reject[np.argpartition(d, d.size - cap)[d.size - cap :]] = True
-    return ~reject
+    keep = np.ones(d.size, dtype=bool)
+    if cap:
+        keep[np.argpartition(d, d.size - cap)[d.size - cap :]] = False
+    return keep
+
+
+@njit(cache=True, error_model="numpy")
+def _gate(
+    d: FloatArray, max_reject_fraction: float, gate_factor: float, min_gate_m: float
+) -> NDArray[np.bool_] | None:
+    """~(d > max(gate_factor * median, min_gate_m)), the upper median of d (N,) [m],
+    N >= 1; None where more than the cap would be dropped."""
+    gate_m = gate_factor * np.partition(d, d.size // 2)[d.size // 2]
+    if min_gate_m > gate_m:  # Python's max(gate_m, min_gate_m), NaN included
+        gate_m = min_gate_m
+    keep = np.logical_not(d > gate_m)
+    if d.size - np.count_nonzero(keep) > int(max_reject_fraction * d.size):
+        return None
+    return keep
 
 
 @dataclass(frozen=True)

@@ -55,24 +55,24 @@ from numpy.typing import ArrayLike, NDArray
 from slam.covariance import (
     add_point_pair,
     hessian_covariance,
-    normal_equations_point,
     solve_step,
     symmetrise_upper,
 )
 from slam.geometry import Array, compose, wrap_angle
-from slam.matching.associate import Settling, compound, reference_model, validate_pose_inputs
+from slam.matching.associate import (
+    Settling,
+    compound,
+    compound_point,
+    reference_model,
+    validate_pose_inputs,
+)
 from slam.matching.base import MatchResult, failed_result
 from slam.matching.kernels import GridArrays
+from slam.matching.trimmed import pairwise_sum
 from slam.scan import Points2D
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
-
-
-def metric_weights(r: FloatArray, L_m: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """M(r) = I - m m^T / (|r|^2 + L^2), m = (r_y, -r_x), as (xx, xy, yy); r: (N, 2) [m]."""
-    K = r[:, 0] ** 2 + r[:, 1] ** 2 + L_m * L_m
-    return 1.0 - r[:, 1] ** 2 / K, r[:, 0] * r[:, 1] / K, 1.0 - r[:, 0] ** 2 / K
 
 
 @njit(cache=True, error_model="numpy")
@@ -129,7 +129,17 @@ def metric_normal_equations(r: FloatArray, c: FloatArray, L_m: float) -> tuple[A
 
 def metric_step(r: FloatArray, c: FloatArray, L_m: float) -> Array:
     """q_min = argmin_q sum d_ap(r_i, q (+) c_i)^2 (eq. 2); r, c: (N, 2) [m]. Returns (3,)."""
-    return solve_step(*metric_normal_equations(r, c, L_m))
+    try:  # the common case in one compiled call
+        return _metric_solve(r, c, L_m)
+    except np.linalg.LinAlgError:  # singular, or not finite: solve_step's fallbacks
+        return solve_step(*metric_normal_equations(r, c, L_m))
+
+
+@njit(cache=True)
+def _metric_solve(r: FloatArray, c: FloatArray, L_m: float) -> Array:
+    """solve_step's compiled case (np.linalg.solve: the same gesv, the same bits)."""
+    H, g = metric_normal_equations(r, c, L_m)
+    return np.linalg.solve(H, g)
 
 
 class MbICPMatcher:
@@ -181,17 +191,17 @@ class MbICPMatcher:
         T_init, P_init = validate_pose_inputs(T_init, P_init)
         if len(reference) < 3 or len(new) < 3:
             return failed_result(self.name, T_init, P_init, 0, 0)
-        n = new.xy
+        n = np.ascontiguousarray(new.xy, dtype=np.float64)
         grid = reference_model(reference).grid.arrays  # type: ignore[union-attr]
+        hint = np.full(len(n), grid[0].shape[0], np.intp)  # metric_closest's guesses
         bound_m = self.association_bound_m(P_init)
         q = T_init.copy()
         q[2] = wrap_angle(q[2])
         converged = False
         settle = Settling.of(self)
         for k in range(1, self.max_iterations + 1):
-            c, _, _ = compound(q, n)  # c_i = q_k (+) n_i
-            i, a, d2 = metric_closest(grid, c, bound_m, self.L_m)
-            i, a, q_min = self._select(a, n[i], c[i], i, d2, q)
+            i, a, n_i, c_i, d2 = metric_pairs(grid, q, n, bound_m, self.L_m, hint)
+            i, a, q_min = self._select(a, n_i, c_i, i, d2, q)
             if i.size < self.min_inliers:
                 return failed_result(self.name, T_init, P_init, k, int(i.size))
             q_prev, q = q, compose(q_min, q)  # q_{k+1} = q_min (+) q_k
@@ -220,18 +230,47 @@ class MbICPMatcher:
         self, r: FloatArray, n: FloatArray, q: Array, converged: bool, iterations: int
     ) -> MatchResult:
         """Eq. (10) of the metric cost at q for the final pairs (r_j, n_i), and the RMS."""
-        c, u, v = compound(q, n)
-        e = r - c
-        H, _, chi2 = normal_equations_point(u, v, *metric_weights(r, self.L_m), e[:, 0], e[:, 1])
+        H, chi2, mse = metric_hessian(q, n, r, self.L_m)
         return MatchResult(
             T_ref_new=q,
             covariance=hessian_covariance(H, chi2, 2 * n.shape[0], float(q[2])),
             converged=converged,
             iterations=iterations,
             inliers=int(n.shape[0]),
-            error=float(np.sqrt(np.mean(np.sum(e * e, axis=1)))),
+            error=float(np.sqrt(mse)),
             method=self.name,
         )
+
+
+@njit(cache=True, error_model="numpy")
+def metric_hessian(
+    q: Array, n: FloatArray, r: FloatArray, L_m: float
+) -> tuple[Array, float, float]:
+    """H = sum Jq^T M(r_i) Jq and chi2 = sum e^T M(r_i) e of the pairs (r_i, n_i) at q,
+    e_i = r_i - q (+) n_i, and the mean of |e_i|^2 [m^2] (np.mean's bits); n, r: (N, 2)."""
+    H, g, chi2 = np.zeros((3, 3)), np.zeros(3), 0.0
+    e2 = np.empty(n.shape[0])
+    cos_q, sin_q = np.cos(q[2]), np.sin(q[2])
+    for i in range(n.shape[0]):
+        c_x, c_y, u, v = compound_point(q, cos_q, sin_q, n[i, 0], n[i, 1])
+        r_x, r_y = r[i, 0], r[i, 1]
+        K = r_x * r_x + r_y * r_y + L_m * L_m  # M(r) = I - m m^T / K, m = (r_y, -r_x)
+        w_xx, w_xy, w_yy = 1.0 - r_y * r_y / K, r_x * r_y / K, 1.0 - r_x * r_x / K
+        e_x, e_y = r_x - c_x, r_y - c_y
+        chi2 += add_point_pair(H, g, u, v, w_xx, w_xy, w_yy, e_x, e_y)
+        e2[i] = e_x * e_x + e_y * e_y
+    return symmetrise_upper(H), chi2, pairwise_sum(e2) / n.shape[0]
+
+
+@njit(cache=True, error_model="numpy")
+def metric_pairs(
+    grid: GridArrays, q: Array, n: FloatArray, bound_m: float, L_m: float, hint: IntArray
+) -> tuple[IntArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Step 1 at q: the pairs i of c = q (+) n (n: (N, 2) [m]) and metric_closest
+    (hint as there), as (i, a_i, n_i, c_i, d_ap^2) with a_i the partners [m]."""
+    c, _, _ = compound(q, n)
+    i, j, d2 = metric_closest(grid, c, bound_m, L_m, hint)
+    return i, grid[0][j], n[i], c[i], d2
 
 
 @njit(cache=True, error_model="numpy")
@@ -250,36 +289,78 @@ def euclidean_reach_m(rho_c: float, bound_m: float, L_m: float) -> float:
 
 @njit(cache=True, error_model="numpy")
 def metric_closest(
-    grid: GridArrays, c: FloatArray, bound_m: float, L_m: float
-) -> tuple[IntArray, FloatArray, FloatArray]:
-    """(i, a_i, d_ap^2): each c_i's closest reference point a_i under d_ap (eq. 1), over
-    all grid points, where that is within bound_m [m]; ties go to the lower index.
+    grid: GridArrays, c: FloatArray, bound_m: float, L_m: float, hint: IntArray
+) -> tuple[IntArray, IntArray, FloatArray]:
+    """(i, j, d_ap^2): each c_i's closest reference point j under d_ap (eq. 1), over all
+    grid points, where that is within bound_m [m]; ties go to the lower index.
 
-    c: (N, 2) new points in the reference frame [m]. Scans the cells within
-    euclidean_reach_m of c_i, which hold every point with d_ap <= bound_m.
+    c: (N, 2) new points in the reference frame [m]. hint: (N,) a guess of each c_i's
+    closest point (M: none), e.g. the last iteration's; updated in place to the closest
+    found (M: none). The answer is the same whatever the hint: the candidates are the
+    points of the cells within euclidean_reach_m of c_i, which hold every point with
+    d_ap <= bound_m, visited in rings around c_i's cell, nearest ring first; a point, or
+    a ring, farther than the euclidean_reach_m of the best so far is passed over.
     """
     xy, origin, cell_m, cols, rows, start, order = grid
-    N = c.shape[0]
-    i_out, a, d2 = np.empty(N, np.intp), np.empty((N, 2)), np.empty(N)
+    N, M = c.shape[0], xy.shape[0]
+    i_out, j_out, d2 = np.empty(N, np.intp), np.empty(N, np.intp), np.empty(N)
     bound2 = bound_m * bound_m
     pairs = 0
     for ic in range(N):
         c_x, c_y = c[ic, 0], c[ic, 1]
-        reach = euclidean_reach_m(np.hypot(c_x, c_y), bound_m, L_m)
+        rho_c = np.hypot(c_x, c_y)
+        reach = euclidean_reach_m(rho_c, bound_m, L_m)
         a_lo, a_hi = _cell_span(c_x - origin[0], reach, cell_m, cols)
         b_lo, b_hi = _cell_span(c_y - origin[1], reach, cell_m, rows)
         b, D2_b = -1, np.inf
-        for ca in range(a_lo, a_hi + 1):
-            for t in range(start[ca * rows + b_lo], start[ca * rows + b_hi + 1]):
-                j = order[t]
-                D2 = metric_distance_sq_point(xy[j, 0], xy[j, 1], c_x, c_y, L_m)
-                if D2 < D2_b or (D2 == D2_b and j < b):
-                    b, D2_b = j, D2
+        if a_lo > a_hi or b_lo > b_hi:
+            hint[ic] = M
+            continue
+        h = hint[ic]
+        if 0 <= h < M:  # a candidate if its cell (as Grid's _bin puts it) is scanned
+            h_a = min(int((xy[h, 0] - origin[0]) / cell_m), cols - 1)
+            h_b = min(int((xy[h, 1] - origin[1]) / cell_m), rows - 1)
+            D2_h = metric_distance_sq_point(xy[h, 0], xy[h, 1], c_x, c_y, L_m)
+            if a_lo <= h_a <= a_hi and b_lo <= h_b <= b_hi and D2_h < np.inf:
+                b, D2_b = h, D2_h
+        near_m = _reach_of_best(D2_b, rho_c, L_m)
+        ca = int(np.floor((c_x - origin[0]) / cell_m))  # c_i's own cell, maybe outside
+        cb = int(np.floor((c_y - origin[1]) / cell_m))
+        rings = max(ca - a_lo, a_hi - ca, cb - b_lo, b_hi - cb)
+        for r in range(rings + 1):
+            # a point of ring r lies more than r - 1 cells away (less a rounding margin)
+            if r > 1 and (r - 1) * cell_m * (1.0 - 1e-9) > near_m:
+                break
+            for ga in range(max(ca - r, a_lo), min(ca + r, a_hi) + 1):
+                if abs(ga - ca) == r:  # a whole column of the ring
+                    lo, hi, step = max(cb - r, b_lo), min(cb + r, b_hi), 1
+                else:  # the ring's two cells in this column
+                    lo, hi, step = cb - r, cb + r, 2 * r
+                for gb in range(lo, hi + 1, step):
+                    if gb < b_lo or gb > b_hi:
+                        continue
+                    cell = ga * rows + gb
+                    for t in range(start[cell], start[cell + 1]):
+                        j = order[t]
+                        if (xy[j, 0] - c_x) ** 2 + (xy[j, 1] - c_y) ** 2 > near_m * near_m:
+                            continue  # its d_ap exceeds the best's
+                        D2 = metric_distance_sq_point(xy[j, 0], xy[j, 1], c_x, c_y, L_m)
+                        if D2 < D2_b or (D2 == D2_b and j < b):
+                            b, D2_b = j, D2
+                            near_m = _reach_of_best(D2_b, rho_c, L_m)
+        hint[ic] = b if b >= 0 else M
         if b >= 0 and D2_b <= bound2:
-            i_out[pairs], d2[pairs] = ic, D2_b
-            a[pairs, 0], a[pairs, 1] = xy[b, 0], xy[b, 1]
+            i_out[pairs], j_out[pairs], d2[pairs] = ic, b, D2_b
             pairs += 1
-    return i_out[:pairs], a[:pairs], d2[:pairs]
+    return i_out[:pairs], j_out[:pairs], d2[:pairs]
+
+
+@njit(cache=True, error_model="numpy")
+def _reach_of_best(D2_b: float, rho_c: float, L_m: float) -> float:
+    """euclidean_reach_m [m] of sqrt(D2_b) with a margin (inf for D2_b = inf): every
+    point farther from c has a computed d_ap^2 above D2_b [m^2]. metric_distance_sq_point
+    rounds within ~1e-15 (|r|^2 + L^2) / L^2 of d_ap^2; the margin is 1e-6."""
+    return euclidean_reach_m(rho_c, np.sqrt(max(D2_b, 0.0)) * (1.0 + 1e-6) + 1e-12, L_m)
 
 
 @njit(cache=True, error_model="numpy")
