@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from slam.matching.kernels import Grid, knn_bounded, nearest_pairs
+from slam.matching.kernels import Grid, knn_bounded, nearest_pairs, pairwise_sum
 
 
 def _brute_force(xy: np.ndarray, points: np.ndarray, k: int, radius_m: float):
@@ -83,3 +83,12 @@ def test_knn_bounded_is_the_unbounded_query_whatever_the_guess() -> None:
         d, idx = knn_bounded(grid, xy, np.ascontiguousarray(guess, dtype=np.intp))
         np.testing.assert_array_equal(idx, idx_ref)
         np.testing.assert_array_equal(d, Grid.build(xy).query(xy, k, np.inf)[0])
+
+
+def test_pairwise_sum_has_numpys_bits() -> None:
+    """The compiled sums (eq. 3, the trimmed MSE) are numpy's pairwise summation."""
+    rng = np.random.default_rng(6)
+    for n in [*range(1, 300), 1000, 5000, 20000]:
+        v = rng.exponential(1e-3, n)
+        assert pairwise_sum(v) == np.sum(v)
+        assert pairwise_sum(v) / n == np.mean(v)

@@ -11,7 +11,7 @@ from slam.errors import ConfigError, MatchError
 from slam.geometry import between, compose, rotation, transform_points
 from slam.matching.gtls import GTLSICP, align_correspondences, neighbourhood_covariances
 from slam.matching.icp import closed_form
-from slam.matching.trimmed import TrimmedICP, pairwise_sum, trim
+from slam.matching.trimmed import TrimmedICP, trim
 from slam.scan import Points2D
 
 WORLD = room_world()
@@ -167,15 +167,6 @@ def test_neighbourhood_covariances_have_the_bits_of_the_vectorised_eq3(neighbour
         dx, dy = d[..., 0], d[..., 1]
         vectorised = np.column_stack(((dx * dx).sum(1), (dx * dy).sum(1), (dy * dy).sum(1)))
         np.testing.assert_array_equal(C, vectorised / neighbours)
-
-
-def test_pairwise_sum_has_numpys_bits() -> None:
-    """The compiled sums (eq. 3, the trimmed MSE) are numpy's pairwise summation."""
-    rng = np.random.default_rng(6)
-    for n in [*range(1, 300), 1000, 5000, 20000]:
-        v = rng.exponential(1e-3, n)
-        assert pairwise_sum(v) == np.sum(v)
-        assert pairwise_sum(v) / n == np.mean(v)
 
 
 # ---------------------------------------------------------------- scan matchers

@@ -68,7 +68,7 @@ from slam.matching.associate import (
 )
 from slam.matching.base import MatchResult, failed_result
 from slam.matching.icp import closed_form
-from slam.matching.kernels import knn_bounded
+from slam.matching.kernels import knn_bounded, pairwise_sum
 from slam.matching.trimmed import (
     Associate,
     IntArray,
@@ -78,7 +78,6 @@ from slam.matching.trimmed import (
     isotropic_covariance,
     nearest_within,
     pair_distance_sq,
-    pairwise_sum,
     trim,
     trimmed_fit,
 )

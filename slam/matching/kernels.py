@@ -250,3 +250,29 @@ def _search(
                         e2 = (xy[j, 0] - p_x) ** 2 + (xy[j, 1] - p_y) ** 2
                         if e2 < r2 and _before(e2, j, d2[i, k - 1], idx[i, k - 1]):
                             _insert(d2[i], idx[i], e2, j)
+
+
+@njit(cache=True, error_model="numpy")
+def pairwise_sum(v: FloatArray) -> float:
+    """v.sum() for v (n,) contiguous, compiled with numpy's bits: its pairwise summation,
+    blocks of <= 128 in eight partial sums."""
+    n = v.shape[0]
+    if n > 128:
+        half = n // 2
+        half -= half % 8
+        return pairwise_sum(v[:half]) + pairwise_sum(v[half:])
+    if n < 8:
+        s = 0.0
+        for k in range(n):
+            s += v[k]
+        return s
+    r0, r1, r2, r3, r4, r5, r6, r7 = v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7]
+    i = 8
+    while i < n - n % 8:
+        r0, r1, r2, r3 = r0 + v[i], r1 + v[i + 1], r2 + v[i + 2], r3 + v[i + 3]
+        r4, r5, r6, r7 = r4 + v[i + 4], r5 + v[i + 5], r6 + v[i + 6], r7 + v[i + 7]
+        i += 8
+    s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    for k in range(i, n):
+        s += v[k]
+    return s

@@ -67,8 +67,7 @@ from slam.matching.associate import (
     validate_pose_inputs,
 )
 from slam.matching.base import MatchResult, failed_result
-from slam.matching.kernels import GridArrays
-from slam.matching.trimmed import pairwise_sum
+from slam.matching.kernels import GridArrays, pairwise_sum
 from slam.scan import Points2D
 
 FloatArray = NDArray[np.float64]
