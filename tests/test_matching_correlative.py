@@ -31,8 +31,10 @@ def test_recovers_a_transform_metres_and_degrees_off(seed):
     assert result.converged
     assert np.hypot(*(result.T_ref_new[:2] - truth[:2])) < 0.03
     assert abs(result.T_ref_new[2] - truth[2]) < np.deg2rad(0.5)
-    # the local matcher alone cannot get there from this guess
-    local = make_matcher(MatcherConfig()).match(reference, new, guess, np.diag([1.0, 1.0, 0.1]))
+    # a local match trusting this guess (an odometry-sized prior: pIC's candidates then lie
+    # within 0.5 m of each point) cannot get there; with the prior above it may (test_pic)
+    P_trusted = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])
+    local = make_matcher(MatcherConfig()).match(reference, new, guess, P_trusted)
     assert not local.converged or np.hypot(*(local.T_ref_new[:2] - truth[:2])) > 0.2
 
 

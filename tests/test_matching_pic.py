@@ -207,3 +207,25 @@ def test_the_odometry_prior_gives_the_map_estimate_and_leaves_the_covariance_alo
     b = PICMatcher(use_prior=True).match(reference, scan, T_init, P_init)
     assert np.hypot(*(a.T_ref_new[:2] - b.T_ref_new[:2])) < 0.003
     assert abs(a.T_ref_new[2] - b.T_ref_new[2]) < np.deg2rad(0.1)
+
+
+def test_a_large_rotation_error_with_far_walls_still_finds_its_pairs() -> None:
+    """Seed 000's large range in a 30 m x 20 m hall: a 28 deg start error moves points
+    10-20 m away metres across their beams. The candidates come from each c_i's gate
+    ellipse under P_init (eq. 3's Jq Pq Jq^T), not a fixed 0.5 m disc, so every match
+    finds its pairs (a fixed disc found < 30 in 6 of these 8 and stopped at T_init) and
+    most recover the truth; far walls alone pin some of them less well."""
+    hall = room_world() * 2.5
+    T_init = np.array([0.2, -0.2, np.deg2rad(28.0)])  # the truth is identity
+    P_init = np.diag([0.3**2, 0.3**2, np.deg2rad(34.0) ** 2])
+    t_err, recovered = [], 0
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        T_world_ref = np.array([rng.uniform(3, 8), rng.uniform(3, 17), rng.uniform(-0.5, 0.5)])
+        ref = simulate_scan(hall, T_world_ref, rng).to_points()
+        new = simulate_scan(hall, T_world_ref, rng).to_points()
+        r = PICMatcher().match(ref, new, T_init, P_init)
+        assert r.converged and r.inliers >= 50, (seed, r.iterations, r.inliers)
+        t_err.append(np.hypot(*r.T_ref_new[:2]))
+        recovered += int(t_err[-1] < XY_TOL_M and abs(r.T_ref_new[2]) < THETA_TOL_RAD)
+    assert np.median(t_err) < XY_TOL_M and recovered >= 5, (t_err, recovered)

@@ -276,3 +276,13 @@ def pairwise_sum(v: FloatArray) -> float:
     for k in range(i, n):
         s += v[k]
     return s
+
+
+@njit(cache=True, error_model="numpy")
+def cell_span(offset_m: float, reach_m: float, cell_m: float, cells: int) -> tuple[int, int]:
+    """The first and last cell (clamped to 0..cells - 1) within reach_m of offset_m [m]
+    along one axis of the grid; (1, 0), an empty span, when none is, or offset is NaN."""
+    lo, hi = (offset_m - reach_m) / cell_m, (offset_m + reach_m) / cell_m
+    if not (hi >= 0.0 and lo <= cells - 1):
+        return 1, 0
+    return int(max(lo, 0.0)), int(min(hi, cells - 1.0))

@@ -67,7 +67,7 @@ from slam.matching.associate import (
     validate_pose_inputs,
 )
 from slam.matching.base import MatchResult, failed_result
-from slam.matching.kernels import GridArrays, pairwise_sum
+from slam.matching.kernels import GridArrays, cell_span, pairwise_sum
 from slam.scan import Points2D
 
 FloatArray = NDArray[np.float64]
@@ -309,8 +309,8 @@ def metric_closest(
         c_x, c_y = c[ic, 0], c[ic, 1]
         rho_c = np.hypot(c_x, c_y)
         reach = euclidean_reach_m(rho_c, bound_m, L_m)
-        a_lo, a_hi = _cell_span(c_x - origin[0], reach, cell_m, cols)
-        b_lo, b_hi = _cell_span(c_y - origin[1], reach, cell_m, rows)
+        a_lo, a_hi = cell_span(c_x - origin[0], reach, cell_m, cols)
+        b_lo, b_hi = cell_span(c_y - origin[1], reach, cell_m, rows)
         b, D2_b = -1, np.inf
         if a_lo > a_hi or b_lo > b_hi:
             hint[ic] = M
@@ -360,13 +360,3 @@ def _reach_of_best(D2_b: float, rho_c: float, L_m: float) -> float:
     point farther from c has a computed d_ap^2 above D2_b [m^2]. metric_distance_sq_point
     rounds within ~1e-15 (|r|^2 + L^2) / L^2 of d_ap^2; the margin is 1e-6."""
     return euclidean_reach_m(rho_c, np.sqrt(max(D2_b, 0.0)) * (1.0 + 1e-6) + 1e-12, L_m)
-
-
-@njit(cache=True, error_model="numpy")
-def _cell_span(offset_m: float, reach_m: float, cell_m: float, cells: int) -> tuple[int, int]:
-    """The first and last cell (clamped to 0..cells - 1) within reach_m of offset_m [m]
-    along one axis of the grid; (1, 0), an empty span, when none is, or offset is NaN."""
-    lo, hi = (offset_m - reach_m) / cell_m, (offset_m + reach_m) / cell_m
-    if not (hi >= 0.0 and lo <= cells - 1):
-        return 1, 0
-    return int(max(lo, 0.0)), int(min(hi, cells - 1.0))

@@ -37,8 +37,20 @@ outcome: recovery, NEES, corridor degeneracy):
 * q_min of each association set is one Gauss-Newton step from q_k (eqs. 8-9);
   re-associating until the correction is below epsilon reaches the same fixed point.
   A cycle among a few association sets counts as settled (associate.Settling).
-* The neighbours are queried again only when some c_i has moved more than requery_m since
-  the last query; otherwise its candidate lists are re-scored at the new q_k.
+* The candidates of c_i are the `candidates` reference points nearest to it within its
+  search region: the gate ellipse of its own position, d^T (Jq Pq Jq^T + Jn P_ni Jn^T)^-1
+  d <= chi2_{2,alpha}, or the max_correspondence_m disc, ranked in units of whichever
+  boundary lies farther that way; a_i is the ICNN among them under eq. (3). Algorithm 1
+  takes A from all of S_ref; but the Surface's 1 m^2 along a line would then let a_i
+  be any sample of the wall metres away (the choice follows the local line fits, and
+  precision drops), so the position ellipse, the extent of eq. (3)'s gate for a point
+  without that inflation, bounds the search. It follows P_init: a rotation error
+  theta moves c_i by ~theta |n_i| across the beam, so the region of a far point
+  stretches that way and it still finds its partner from a 34 degree start, where a
+  fixed Euclidean radius leaves fewer than min_inliers pairs. With an odometry-sized Pq,
+  and with P_qmin in stage 2, it is mostly the disc, and the ranking Euclidean.
+* The candidates are queried again when some c_i has moved more than requery_m since
+  the last query, and when Pq changes (stage 2); otherwise they are re-scored at q_k.
 * MatchResult.error is the RMS distance of c_i to a_i's line (to a_i where a_i is not
   on one): the offset along a wall to the nearest sample is sampling, not misfit.
 """
@@ -63,11 +75,11 @@ from slam.geometry import Array, wrap_angle
 from slam.matching.associate import (
     Settling,
     chi2_2dof,
-    compound,
     reference_model,
     validate_pose_inputs,
 )
 from slam.matching.base import MatchResult, failed_result
+from slam.matching.kernels import GridArrays, cell_span
 from slam.scan import Points2D, compound_point, rotate_cov_point
 
 FloatArray = NDArray[np.float64]
@@ -76,9 +88,8 @@ FloatArray = NDArray[np.float64]
 class PICMatcher:
     """Probabilistic iterative correspondence, seed 003 Algorithm 1 (see module doc).
 
-    max_correspondence_m [m]: radius of the candidate search; no pair is
-    farther apart however large P_init is, so it bounds the initial error pIC recovers.
-    candidates: the k nearest reference points examined per new point.
+    max_correspondence_m [m]: the least radius of the search region (module doc).
+    candidates: the reference points examined per new point, nearest in the region.
     confidence: alpha of the chi2_{2,alpha} compatibility gate.
     requery_m [m]: reuse the last candidate lists while no c_i moved more than this.
     settle_iterations: consecutive steps below epsilon that end a stage (Settling).
@@ -136,21 +147,33 @@ class PICMatcher:
         if len(reference) < 3 or len(new) < 3:
             return failed_result(self.name, T_init, P_init, 0, 0, float("inf"))
         ref = reference_model(reference)
+        grid = ref.grid.arrays  # type: ignore[union-attr]
         rows = ref.surface.rows
+        projected_m = _projection_m(rows, grid[0])
         n, P_n = new.xy, new.cov
         reach_m = float(np.max(np.hypot(n[:, 0], n[:, 1])))
         q = T_init.copy()
         q[2] = wrap_angle(q[2])
         Pq = tangent_to_params(P_init, q[2])  # the gate works in the plain parameters
         prior = _Prior(q.copy(), np.linalg.inv(Pq)) if self.use_prior else None
-        q_query, idx, miss = q, np.empty((0, 0), np.intp), np.empty((0, 0), bool)
+        q_query, idx = q, np.empty((0, 0), np.intp)
         converged = refining = False
         settle = self._settling()
         for k in range(1, self.max_iterations + 1):
-            if k == 1 or _moved_m(q, q_query, reach_m) > self.requery_m:
-                c, _, _ = compound(q, n)  # c_i = q_k (+) n_i
-                dist, idx = ref.neighbours(c, self.candidates, self.max_correspondence_m)
-                miss, q_query = np.isinf(dist), q
+            if idx.size == 0 or _moved_m(q, q_query, reach_m) > self.requery_m:
+                idx = _region_candidates(
+                    grid,
+                    rows,
+                    projected_m,
+                    self.max_correspondence_m,
+                    self.candidates,
+                    n,
+                    P_n,
+                    q,
+                    Pq,
+                    self.gate,
+                )
+                miss, q_query = idx < 0, q
             # ICNN and eq. (8): H and chi2 of the measurement noise alone (eq. 10 and
             # the tests); in stage 1 also H_1, g_1 with eq. (3)'s weights as published
             H, g, chi2, H_1, g_1, n_pairs, rms_m = _icnn_normal_equations(
@@ -171,6 +194,7 @@ class PICMatcher:
                 # noise, H^-1 (not s^2 H^-1: while pairs are still wrong s^2 is large)
                 refining = True
                 Pq = hessian_covariance_params(H, chi2, 2 * n_pairs, s2_min=1.0)
+                idx = np.empty((0, 0), np.intp)  # the search region shrinks with Pq
                 settle = self._settling()
         return MatchResult(
             T_ref_new=q,
@@ -203,6 +227,14 @@ def _moved_m(q: Array, q_ref: Array, reach_m: float) -> float:
     """Bound on how far any q (+) n_i moved from q_ref (+) n_i, |n_i| <= reach_m [m]."""
     dtheta = abs(float(wrap_angle(q[2] - q_ref[2])))
     return float(np.hypot(q[0] - q_ref[0], q[1] - q_ref[1])) + dtheta * reach_m
+
+
+def _projection_m(rows: FloatArray, xy: FloatArray) -> float:
+    """How far the Surface moved any reference point xy (M, 2) onto its line [m]; only
+    points on a line (t != 0) are moved, the others keep theirs or are out of reach."""
+    on_line = np.any(rows[:-1, 5:7] != 0.0, axis=1)
+    d = rows[:-1, :2][on_line] - xy[on_line]
+    return float(np.sqrt(np.max(np.sum(d * d, axis=1)))) if d.size else 0.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -267,3 +299,65 @@ def _icnn_normal_equations(
         n_pairs += 1
     rms_m = np.sqrt(max(off2 / n_pairs, 0.0)) if n_pairs else np.inf
     return symmetrise_upper(H), g, chi2, symmetrise_upper(H_1), g_1, n_pairs, rms_m
+
+
+@njit(cache=True, error_model="numpy")
+def _region_candidates(
+    grid: GridArrays,
+    rows: FloatArray,
+    projected_m: float,
+    radius_m: float,
+    K: int,
+    n: FloatArray,
+    P_n: FloatArray,
+    q: Array,
+    Pq: Array,
+    gate: float,
+) -> NDArray[np.intp]:
+    """(N, K) each c_i's K nearest Surface rows within its search region (module doc),
+    nearest first, -1 where there are fewer.
+
+    grid: the reference points as measured, which the Surface moved by at most
+    projected_m [m]; rows: Surface rows (x, y, ...); radius_m [m]: the disc; n: (N, 2)
+    new points [m], P_n: (N, 2, 2) their covariances [m^2]; q: q_k; Pq: (3, 3) in the
+    plain parameters. s = min(|d|^2 / radius_m^2, d^T P_c^-1 d / gate), d = r_j - c_i,
+    P_c = Jq Pq Jq^T + Jn P_ni Jn^T: the region is s <= 1 and the ranking is by s, ties
+    to the lower index.
+    """
+    xy, origin, cell_m, cols, n_rows, start, order = grid
+    idx = np.full((n.shape[0], K), -1, np.intp)
+    best_s = np.empty(K)
+    radius2 = radius_m * radius_m
+    cos_q, sin_q = np.cos(q[2]), np.sin(q[2])
+    for i in range(n.shape[0]):
+        c_x, c_y, u, v = compound_point(q, cos_q, sin_q, n[i, 0], n[i, 1])  # c_i = q (+) n_i
+        n_xx, n_xy, n_yy = rotate_cov_point(cos_q, sin_q, P_n[i, 0, 0], P_n[i, 0, 1], P_n[i, 1, 1])
+        # P_c = Jq Pq Jq^T + Jn P_ni Jn^T with Jq = [[1, 0, u], [0, 1, v]]
+        c_xx = Pq[0, 0] + 2.0 * u * Pq[0, 2] + u * u * Pq[2, 2] + n_xx
+        c_xy = Pq[0, 1] + u * Pq[1, 2] + v * Pq[0, 2] + u * v * Pq[2, 2] + n_xy
+        c_yy = Pq[1, 1] + 2.0 * v * Pq[1, 2] + v * v * Pq[2, 2] + n_yy
+        c_det_gate = (c_xx * c_yy - c_xy * c_xy) * gate
+        # the cells of the bounding box of the disc and the ellipse, widened by
+        # projected_m: the grid holds the points before the Surface moved them
+        half_x = max(np.sqrt(gate * c_xx), radius_m) + projected_m
+        half_y = max(np.sqrt(gate * c_yy), radius_m) + projected_m
+        a_lo, a_hi = cell_span(c_x - origin[0], half_x, cell_m, cols)
+        b_lo, b_hi = cell_span(c_y - origin[1], half_y, cell_m, n_rows)
+        best_s[:] = np.inf
+        best = idx[i]
+        for ca in range(a_lo, a_hi + 1):
+            for t in range(start[ca * n_rows + b_lo], start[ca * n_rows + b_hi + 1]):
+                j = order[t]
+                d_x, d_y = rows[j, 0] - c_x, rows[j, 1] - c_y  # r_j - c_i
+                s = min(
+                    (d_x * d_x + d_y * d_y) / radius2,
+                    (c_yy * d_x * d_x - 2.0 * c_xy * d_x * d_y + c_xx * d_y * d_y) / c_det_gate,
+                )
+                m = K - 1
+                if not s <= 1.0 or not (s < best_s[m] or (s == best_s[m] and j < best[m])):
+                    continue
+                while m > 0 and (s < best_s[m - 1] or (s == best_s[m - 1] and j < best[m - 1])):
+                    best_s[m], best[m] = best_s[m - 1], best[m - 1]
+                    m -= 1
+                best_s[m], best[m] = s, j
+    return idx
