@@ -14,9 +14,11 @@ from synthetic import (
     tangent_error,
 )
 
+from slam.covariance import tangent_to_params
 from slam.errors import SlamError
 from slam.geometry import between, compose
-from slam.matching.pic import PICMatcher
+from slam.matching.associate import chi2_2dof, reference_model
+from slam.matching.pic import PICMatcher, _projection_m, _region_candidates
 from slam.scan import Points2D
 
 WORLD = room_world()
@@ -229,3 +231,37 @@ def test_a_large_rotation_error_with_far_walls_still_finds_its_pairs() -> None:
         t_err.append(np.hypot(*r.T_ref_new[:2]))
         recovered += int(t_err[-1] < XY_TOL_M and abs(r.T_ref_new[2]) < THETA_TOL_RAD)
     assert np.median(t_err) < XY_TOL_M and recovered >= 5, (t_err, recovered)
+
+
+@pytest.mark.parametrize("P_init", [P_ODOM, np.diag([0.3**2, 0.3**2, np.deg2rad(34.0) ** 2])])
+def test_region_candidates_are_the_nearest_in_the_region(P_init: np.ndarray) -> None:
+    """The compiled search (grid cells, the disc-only shortcut where c_i's gate ellipse
+    lies inside the disc) returns exactly the brute-force answer over all Surface rows:
+    the K smallest s = min(|d|^2 / r^2, d^T P_c^-1 d / chi2) <= 1, ties to the lower
+    index, nearest first; with an odometry prior and with a 34 deg one."""
+    rng = np.random.default_rng(7)
+    ref, new, _, T_init = scan_to_map_case(rng)
+    model = reference_model(ref)
+    rows, grid = model.surface.rows, model.grid.arrays
+    radius_m, K, gate = 0.5, 4, chi2_2dof(0.95)
+    q = T_init + np.array([0.05, -0.05, np.deg2rad(3.0)])
+    Pq = tangent_to_params(P_init, q[2])
+    idx = _region_candidates(
+        grid, rows, _projection_m(rows, grid[0]), radius_m, K, new.xy, new.cov, q, Pq, gate
+    )
+    c, s = np.cos(q[2]), np.sin(q[2])
+    R = np.array([[c, -s], [s, c]])
+    n_found = 0
+    for i, n_i in enumerate(new.xy):
+        d = rows[:-1, :2] - (R @ n_i + q[:2])
+        Jq = np.array([[1.0, 0.0, -(R @ n_i)[1]], [0.0, 1.0, (R @ n_i)[0]]])
+        P_c = Jq @ Pq @ Jq.T + R @ new.cov[i] @ R.T
+        maha = d @ np.linalg.inv(P_c) * d
+        s_all = np.minimum(np.sum(d * d, axis=1) / radius_m**2, np.sum(maha, axis=1) / gate)
+        j = np.arange(len(d))
+        inside = s_all <= 1.0
+        expected = j[inside][np.lexsort((j[inside], s_all[inside]))][:K]
+        assert np.array_equal(idx[i, : len(expected)], expected), i
+        assert np.all(idx[i, len(expected) :] == -1)
+        n_found += len(expected)
+    assert n_found > 2 * len(new.xy)  # most points have several candidates

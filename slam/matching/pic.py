@@ -229,12 +229,19 @@ def _moved_m(q: Array, q_ref: Array, reach_m: float) -> float:
     return float(np.hypot(q[0] - q_ref[0], q[1] - q_ref[1])) + dtheta * reach_m
 
 
+@njit(cache=True, error_model="numpy")
 def _projection_m(rows: FloatArray, xy: FloatArray) -> float:
     """How far the Surface moved any reference point xy (M, 2) onto its line [m]; only
-    points on a line (t != 0) are moved, the others keep theirs or are out of reach."""
-    on_line = np.any(rows[:-1, 5:7] != 0.0, axis=1)
-    d = rows[:-1, :2][on_line] - xy[on_line]
-    return float(np.sqrt(np.max(np.sum(d * d, axis=1)))) if d.size else 0.0
+    points on a line (t != 0) are moved, the others keep theirs or are out of reach.
+    Compiled: as numpy expressions it cost a tenth of a consecutive match."""
+    far2 = 0.0
+    for j in range(xy.shape[0]):
+        if rows[j, 5] != 0.0 or rows[j, 6] != 0.0:
+            d_x, d_y = rows[j, 0] - xy[j, 0], rows[j, 1] - xy[j, 1]
+            e2 = d_x * d_x + d_y * d_y
+            if e2 > far2 or np.isnan(e2):  # NaN propagates, as np.max
+                far2 = e2
+    return np.sqrt(far2)
 
 
 @njit(cache=True, error_model="numpy")
@@ -336,28 +343,39 @@ def _region_candidates(
         c_xx = Pq[0, 0] + 2.0 * u * Pq[0, 2] + u * u * Pq[2, 2] + n_xx
         c_xy = Pq[0, 1] + u * Pq[1, 2] + v * Pq[0, 2] + u * v * Pq[2, 2] + n_xy
         c_yy = Pq[1, 1] + 2.0 * v * Pq[1, 2] + v * v * Pq[2, 2] + n_yy
-        c_det_gate = (c_xx * c_yy - c_xy * c_xy) * gate
+        c_det = c_xx * c_yy - c_xy * c_xy
+        # the ellipse lies well inside the disc (its largest semi-axis sqrt(gate *
+        # lambda_max) <= radius_m / sqrt(2), P_c not near singular): then s is
+        # |d|^2 / radius_m^2 for every point (the ellipse term is at least twice it, far
+        # beyond rounding), and the region is the disc; its box is then the disc's
+        lambda_max = 0.5 * (c_xx + c_yy) + np.sqrt(0.25 * (c_xx - c_yy) ** 2 + c_xy * c_xy)
+        in_disc = gate * lambda_max <= 0.5 * radius2 and c_det > 1e-8 * (c_xx + c_yy) ** 2
+        c_det_gate = c_det * gate
         # the cells of the bounding box of the disc and the ellipse, widened by
         # projected_m: the grid holds the points before the Surface moved them
-        half_x = max(np.sqrt(gate * c_xx), radius_m) + projected_m
-        half_y = max(np.sqrt(gate * c_yy), radius_m) + projected_m
+        half_x = (radius_m if in_disc else max(np.sqrt(gate * c_xx), radius_m)) + projected_m
+        half_y = (radius_m if in_disc else max(np.sqrt(gate * c_yy), radius_m)) + projected_m
         a_lo, a_hi = cell_span(c_x - origin[0], half_x, cell_m, cols)
         b_lo, b_hi = cell_span(c_y - origin[1], half_y, cell_m, n_rows)
         best_s[:] = np.inf
         best = idx[i]
+        s_max = 1.0  # the region's bound, or the K-th best's once there are K
         for ca in range(a_lo, a_hi + 1):
             for t in range(start[ca * n_rows + b_lo], start[ca * n_rows + b_hi + 1]):
                 j = order[t]
                 d_x, d_y = rows[j, 0] - c_x, rows[j, 1] - c_y  # r_j - c_i
-                s = min(
-                    (d_x * d_x + d_y * d_y) / radius2,
-                    (c_yy * d_x * d_x - 2.0 * c_xy * d_x * d_y + c_xx * d_y * d_y) / c_det_gate,
-                )
-                m = K - 1
-                if not s <= 1.0 or not (s < best_s[m] or (s == best_s[m] and j < best[m])):
+                s = (d_x * d_x + d_y * d_y) / radius2
+                if not in_disc:
+                    s = min(
+                        s,
+                        (c_yy * d_x * d_x - 2.0 * c_xy * d_x * d_y + c_xx * d_y * d_y) / c_det_gate,
+                    )
+                m = K - 1  # as near as the K-th with a higher index: ranks after it
+                if not s <= s_max or (s == best_s[m] and j > best[m]):
                     continue
                 while m > 0 and (s < best_s[m - 1] or (s == best_s[m - 1] and j < best[m - 1])):
                     best_s[m], best[m] = best_s[m - 1], best[m - 1]
                     m -= 1
                 best_s[m], best[m] = s, j
+                s_max = min(1.0, best_s[K - 1])
     return idx
