@@ -166,14 +166,16 @@ def part_one(url: str, records: list[LaserRecord], batch: int, out: Path) -> Non
         f"| nodes / loop closures | {result.nodes} / {result.loop_closures} | "
         f"{summary.nodes} / {summary.loops_accepted} | same |"
     )
-    for label, s in (("after the final optimize", s_http), ("streamed, before it", s_raw)):
+    # the offline run ends with the final optimize: only that row is held to identity
+    rows = (("after the final optimize", s_http, "identical"), ("streamed, before it", s_raw, ""))
+    for label, s, target in rows:
         print(
             f"| abs dt [m], {label} | {s.abs_dt_mean:.4f} ± {s.abs_dt_std:.4f} | "
-            f"{s_off.abs_dt_mean:.4f} ± {s_off.abs_dt_std:.4f} | identical |"
+            f"{s_off.abs_dt_mean:.4f} ± {s_off.abs_dt_std:.4f} | {target} |"
         )
         print(
             f"| abs dyaw [deg], {label} | {s.abs_dyaw_mean:.3f} ± {s.abs_dyaw_std:.3f} | "
-            f"{s_off.abs_dyaw_mean:.3f} ± {s_off.abs_dyaw_std:.3f} | identical |"
+            f"{s_off.abs_dyaw_mean:.3f} ± {s_off.abs_dyaw_std:.3f} | {target} |"
         )
     print(
         f"| max pose difference HTTP vs offline | {diff:.3g} (stamps "
