@@ -127,11 +127,6 @@ class PICMatcher:
         self.use_prior = use_prior
         self.settle_iterations = settle_iterations
 
-    def _settling(self) -> Settling:
-        return Settling(
-            self.epsilon_xy_m, self.epsilon_theta_rad, settle_iterations=self.settle_iterations
-        )
-
     def match(
         self, reference: Points2D, new: Points2D, T_init: ArrayLike, P_init: ArrayLike
     ) -> MatchResult:
@@ -158,7 +153,7 @@ class PICMatcher:
         prior = _Prior(q.copy(), np.linalg.inv(Pq)) if self.use_prior else None
         q_query, idx = q, np.empty((0, 0), np.intp)
         converged = refining = False
-        settle = self._settling()
+        settle = Settling.of(self)
         for k in range(1, self.max_iterations + 1):
             if idx.size == 0 or _moved_m(q, q_query, reach_m) > self.requery_m:
                 idx = _region_candidates(
@@ -195,7 +190,7 @@ class PICMatcher:
                 refining = True
                 Pq = hessian_covariance_params(H, chi2, 2 * n_pairs, s2_min=1.0)
                 idx = np.empty((0, 0), np.intp)  # the search region shrinks with Pq
-                settle = self._settling()
+                settle = Settling.of(self)
         return MatchResult(
             T_ref_new=q,
             # eq. (10): measurement noise only, the prior Pq is not in H
