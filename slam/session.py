@@ -420,8 +420,7 @@ class Session:
             self.graph.remove_loops(dropped)
             self.stats.loops_dropped += len(dropped)
         self.graph.optimize_batch()
-        if dropped:
-            self._refresh_local_maps()
+        self._refresh_local_maps()  # the batch moves keyframes within each window too
         return loops
 
     def trajectory(self, trajectory_id: int) -> tuple[Array, Array]:

@@ -112,3 +112,13 @@ def test_loop_searches_are_spread_one_step_per_scan_plus_the_backlog():
     assert most <= 3  # the backlog stays short
     session.finish_loop_searches()
     assert not session._loop_searches
+
+
+def test_after_optimize_each_local_map_sits_at_the_optimised_poses(slice_run):
+    # the batch moves keyframes relative to each other; the next scan of the trajectory
+    # must be matched against its window at those poses, not at iSAM2's earlier ones
+    _, session, _, _ = slice_run
+    traj = session._trajectory(0)
+    window = traj.keyframes[-session.config.local_map.keyframes :]
+    assert traj.local_map is not None
+    assert traj.local_map.fits(window, session._relative_poses(window[-1], window))
