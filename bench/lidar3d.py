@@ -31,7 +31,7 @@ from slam.lidar.odometry import LidarOdometry
 from slam.lidar.registration import CloudRegistration, RegistrationMethod
 from slam.lidar.session import Session3D, odometry_covariance_3d
 from slam.offline import run_clouds
-from slam.pose_graph import EdgeKind
+from slam.pose_graph import EdgeKind, PoseGraph3D
 from slam.scan import PointCloud
 from slam.sim.sequence import simulate_loop
 
@@ -135,6 +135,7 @@ class LoopRun:
     cpu_fps: float
     points_per_scan: float
     nees: dict[str, tuple[float, float]]  # factor kind -> (mean, median) NEES vs the truth
+    keyframe_ate_m: tuple[float, float]  # keyframes' ATE rmse: own covariances, best weighting
 
 
 def part_b(
@@ -207,6 +208,10 @@ def part_b(
                 len(seq.clouds) / cpu_s,
                 float(np.mean([len(c) for c in seq.clouds])),
                 factor_nees(session, truth),
+                (
+                    keyframe_ate(session.graph, truth),
+                    keyframe_ate(reweighted(session, truth), truth),
+                ),
             )
         )
     return runs
@@ -232,6 +237,43 @@ def factor_nees(session: Session3D, truth: dict[int, Array]) -> dict[str, tuple[
     return {k: (float(np.mean(v)), float(np.median(v))) for k, v in out.items() if v}
 
 
+def keyframe_ate(graph: PoseGraph3D, truth: dict[int, Array]) -> float:
+    """ATE rmse [m] of the graph's nodes (the keyframes) against their true poses."""
+    nodes = sorted(truth)
+    T = np.array([graph.pose(n) for n in nodes])
+    return ate(np.array([truth[n] for n in nodes]), T).translation.rmse
+
+
+def reweighted(session: Session3D, truth: dict[int, Array]) -> PoseGraph3D:
+    """The session's graph, optimised again with every between-factor weighted by the
+    second moment of the between-factors' actual errors xi = Log(T_i_j^-1 T_i_j_true)
+    (6, 6): the best any covariance of these factors can do with these measurements, so
+    the ATE it gives is the floor for better covariances alone."""
+    edges = session.graph.edges
+    xi = np.array(
+        [
+            se3_log(se3_between(e.measurement, se3_between(truth[e.i], truth[e.j])))
+            for e in edges
+            if e.kind is EdgeKind.scan_match
+        ]
+    )
+    S = xi.T @ xi / len(xi)
+    graph = PoseGraph3D()
+    priors = session.graph.priors
+    for n in session.graph.nodes:
+        graph.add_node(n, session.graph.pose(n), priors.get(n))
+    for e in edges:
+        if e.kind is EdgeKind.loop:
+            graph.add_loop(e.i, e.j, e.measurement, e.covariance, e.robust)
+        elif e.kind is EdgeKind.scan_match:
+            graph.add_scan_match(e.i, e.j, e.measurement, S)
+        else:
+            graph.add_odometry(e.i, e.j, e.measurement, e.covariance)
+    graph.update(flush=True)
+    graph.optimize_batch()
+    return graph
+
+
 def print_part_b(runs: list[LoopRun], args: argparse.Namespace) -> None:
     print(
         f"(b) simulated loop: {args.frames} frames, {args.beams} beams x {args.columns} "
@@ -250,6 +292,12 @@ def print_part_b(runs: list[LoopRun], args: argparse.Namespace) -> None:
     for r in runs:
         nees = ", ".join(f"{k} {m:.1f} / {md:.1f}" for k, (m, md) in r.nees.items())
         print(f"NEES mean / median (6 dof: 6 / 5.35), {r.name}: {nees}")
+    for r in runs:
+        own, best = r.keyframe_ate_m
+        print(
+            f"keyframe ATE rmse, {r.name}: {own:.3f} m with the factors' own covariances, "
+            f"{best:.3f} m with the best weighting (their actual error moment)"
+        )
     base, loops = runs[0].ate.translation.rmse, runs[-1].ate.translation.rmse
     print(f"ATE ratio without / with loops: {base / loops:.2f} (target >= 3)")
 
