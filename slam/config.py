@@ -64,7 +64,9 @@ class MbICPConfig(_Model):
     L_m: float = Field(3.0, gt=0, le=20.0, description="L of the metric, eq. (6)")
     trim_fraction: float = Field(0.05, ge=0, lt=0.5, description="worst pairs dropped (mbicp)")
     ida_max_reject_fraction: float = Field(0.2, ge=0, lt=0.5)
-    ida_gate_factor: float = Field(3.0, ge=1, le=20, description="x median helix distance")
+    ida_gate_factor: float = Field(
+        3.0, ge=1, le=20, description="x d_s, the farthest helix distance the cap leaves"
+    )
     ida_min_gate_m: float = Field(0.01, ge=0, le=1.0)
 
 

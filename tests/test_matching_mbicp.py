@@ -143,11 +143,49 @@ def test_helix_distance_matches_a_brute_force_minimum() -> None:
 
 
 def test_ida_select_never_drops_more_than_the_cap() -> None:
-    d = np.r_[np.full(70, 0.02), np.full(30, 1.0)]  # 30 % far away
-    keep = ida_select(d, max_reject_fraction=0.2)
-    assert (~keep).sum() == 20
-    assert np.all(keep[:70])  # the 20 dropped are among the far ones
+    """The gate is 3 d_s, d_s the farthest distance the 20 % cap leaves: the far ones go
+    while they are within the cap; past it (the premise broken) d_s is far and none go."""
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        d = rng.exponential(rng.uniform(0.01, 0.5), rng.integers(1, 300))
+        assert (~ida_select(d, max_reject_fraction=0.2)).sum() <= int(0.2 * d.size)
+    d = np.r_[np.full(85, 0.02), np.full(15, 1.0)]  # 15 % far away
+    np.testing.assert_array_equal(ida_select(d, max_reject_fraction=0.2), d < 0.5)
+    assert ida_select(np.r_[np.full(70, 0.02), np.full(30, 1.0)]).all()
     assert ida_select(np.full(50, 0.005)).all()  # nearly perfect data: min_gate_m keeps all
+
+
+def _corridor_scan(x_m: float, rng: np.random.Generator) -> Points2D:
+    """Rays every degree over 180 from (x_m, 0) in a corridor 2.4 m wide whose end wall
+    is at x = 5 m (open behind), seed 000 IV-A's noise: +-0.025 m, 10 % +-0.5 m more."""
+    a = np.deg2rad(np.arange(-90.0, 90.0, 1.0))
+    c, s = np.cos(a), np.sin(a)
+    t = np.minimum(1.2 / np.maximum(np.abs(s), 1e-9), (5.0 - x_m) / np.maximum(c, 1e-9))
+    t += rng.uniform(-0.025, 0.025, t.size)
+    out = rng.random(t.size) < 0.1
+    t[out] += rng.uniform(-0.5, 0.5, out.sum())
+    xy = np.column_stack((t * c, t * s))
+    return Points2D(xy, np.tile(np.eye(2) * 1e-4, (len(xy), 1, 1)))
+
+
+def test_ida_keeps_the_end_wall_of_a_corridor() -> None:
+    """Only the end wall (~12 % of the pairs) observes the motion along a corridor, and
+    q_ref, one step on fixed pairs, is still off along it: their helix distances are many
+    times the median. A gate on 3x the median dropped them all and the match settled at
+    T_init (0 of 8; plain MbICP 5 of 8); the gate on the cap's d_s keeps them."""
+    m = MbICPIDAMatcher(  # seed 000 IV-A's stopping rule
+        max_iterations=300, epsilon_xy_m=5e-4, epsilon_theta_rad=5e-4, settle_iterations=5
+    )
+    T_true = np.array([0.25, 0.0, 0.0])
+    P = np.diag([0.3**2, 0.3**2, np.deg2rad(10.0) ** 2])
+    recovered = 0
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        ref, new = _corridor_scan(0.0, rng), _corridor_scan(T_true[0], rng)
+        T_init = np.array([0.0, 0.05, np.deg2rad(5.0) * (-1) ** seed])
+        e = between(T_true, m.match(ref, new, T_init, P).T_ref_new)
+        recovered += bool(np.hypot(e[0], e[1]) < 0.02 and abs(e[2]) < 0.01)
+    assert recovered >= 7
 
 
 @pytest.mark.parametrize("seed", range(4))

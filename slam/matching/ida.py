@@ -16,11 +16,18 @@ Each iteration of MbICP-IDA (seed 000, section III):
    paper's experiments); `ida_select`;
 4. q_min: the least squares (eq. 2) again over the rest A', then q_{k+1} = q_min (+) q_k.
 
-"Far" (the paper leaves the threshold open): d_i > gate_factor * median(d) and
-d_i > min_gate_m; if more than max_reject_fraction of A qualify, only that many of the
-largest are dropped. The median is robust while most associations are right (the
-paper's assumption: the static structure is predominant), and min_gate_m keeps nearly
-perfect data from losing its best pairs to a vanishing median.
+"Far" (the paper leaves the threshold open): d_i > gate_factor * d_s and d_i > min_gate_m,
+d_s the distance of the farthest association the cap leaves, the (N - cap)-th smallest d
+with cap = max_reject_fraction * N. The paper's premise (the static structure is
+predominant; at most the cap of A is wrong) makes d_s a right association's distance.
+Right associations are not alike: q_ref comes from one least-squares step on pairs held
+fixed, so along a weakly observed direction (a corridor) it is still off, and only the few
+pairs that observe that direction (the end walls, far points) carry the error. Their
+d is many times the median; a gate on the median drops all of them, the step
+on A' then has no pull along the corridor and the match settles where it started
+(tests/test_matching_mbicp.py has the case). d_s bounds the right ones by the paper's own
+assumption instead, and at most the cap exceed gate_factor * d_s >= d_s by construction.
+min_gate_m keeps nearly perfect data from losing its best pairs to a vanishing d_s.
 
 The OCR of eqs. (5) and (11) is garbled; they are re-derived from eq. (3) here: the
 helix's translation is p_i + |n_i| (cos, sin)(theta + beta) with beta the angle of -n_i,
@@ -88,33 +95,24 @@ def ida_select(
     gate_factor: float = 3.0,
     min_gate_m: float = 0.01,
 ) -> NDArray[np.bool_]:
-    """The associations kept (True) given their helix distances d (N,) [m] (step 3)."""
-    if not d.size:
-        return np.ones(0, dtype=bool)
-    keep = _gate(d, max_reject_fraction, gate_factor, min_gate_m)
-    if keep is not None:
-        return keep
-    # more than the cap qualify: keep the paper's bound, drop only the cap largest
-    cap = int(max_reject_fraction * d.size)
-    keep = np.ones(d.size, dtype=bool)
-    if cap:
-        keep[np.argpartition(d, d.size - cap)[d.size - cap :]] = False
-    return keep
+    """The associations kept (True) given their helix distances d (N,) [m] (step 3).
+
+    gate_factor >= 1, so at most int(max_reject_fraction * N) are dropped."""
+    return _gate(d, max_reject_fraction, gate_factor, min_gate_m)
 
 
 @njit(cache=True, error_model="numpy")
 def _gate(
     d: FloatArray, max_reject_fraction: float, gate_factor: float, min_gate_m: float
-) -> NDArray[np.bool_] | None:
-    """~(d > max(gate_factor * median, min_gate_m)), the upper median of d (N,) [m],
-    N >= 1; None where more than the cap would be dropped."""
-    gate_m = gate_factor * np.partition(d, d.size // 2)[d.size // 2]
+) -> NDArray[np.bool_]:
+    """~(d > max(gate_factor * d_s, min_gate_m)), d_s the (N - cap)-th smallest of d (N,)."""
+    if d.size == 0:
+        return np.ones(0, dtype=np.bool_)
+    s = d.size - 1 - int(max_reject_fraction * d.size)
+    gate_m = gate_factor * np.partition(d, s)[s]
     if min_gate_m > gate_m:  # Python's max(gate_m, min_gate_m), NaN included
         gate_m = min_gate_m
-    keep = np.logical_not(d > gate_m)
-    if d.size - np.count_nonzero(keep) > int(max_reject_fraction * d.size):
-        return None
-    return keep
+    return np.logical_not(d > gate_m)
 
 
 @dataclass(frozen=True)
@@ -156,8 +154,9 @@ class MbICPIDAMatcher(MbICPMatcher):
     """MbICP whose outlier step is the IDA filter (see the module doc).
 
     ida_max_reject_fraction: most associations dropped per iteration (paper: 0.2);
-    ida_gate_factor, ida_min_gate_m [m]: the gate max(factor * median d, min) on the
-    helix distance. Other parameters as MbICPMatcher (its trim_fraction is not used).
+    ida_gate_factor, ida_min_gate_m [m]: the gate max(factor * d_s, min) on the
+    helix distance (d_s: see the module doc). Other parameters as MbICPMatcher (its
+    trim_fraction is not used).
     """
 
     name = "mbicp_ida"
