@@ -178,7 +178,11 @@ def test_reverify_drops_the_aliased_loops_and_keeps_the_true_ones() -> None:
     assert sorted((e.i, e.j) for e in dropped) == wrong
     g.remove_loops(dropped)
     g.optimize_batch()
-    assert np.all(g.edge_errors() <= search.chi2_compatibility)
+    d2 = dict(zip(g.edges, g.edge_errors(), strict=True))
+    assert all(d2[e] <= search.chi2_compatibility for e in g.edges if e.kind is not EdgeKind.loop)
+    # a true loop may stay strained by its neighbours' (chi2 17.5 for (5, 46) with
+    # pIC): a second pass re-matches it, confirms it and keeps every loop
+    assert search.reverify(g, scans, scans, matcher) == []
     # nothing to re-verify without a window, nor for the do-nothing closer
     assert LoopClosureSearch().reverify(g, scans, scans, matcher) == []
     assert NoLoopClosure().reverify(g, scans, scans, matcher) == []

@@ -31,6 +31,9 @@ FloatArray = NDArray[np.float64]
 _OUT_OF_REACH_M = 1e9
 # variance along a fitted line: uninformative at the scale of any gate [m^2]
 _ALONG_LINE_VAR_M2 = 1.0
+# [m] the sparsest sampling a point without a line fit is a partner with: there
+# d_1^2 / 12 reaches _ALONG_LINE_VAR_M2, so a sample that sparse says nothing along u
+_SPACING_MAX_M = 3.5
 
 _CACHE: weakref.WeakKeyDictionary[Points2D, ReferenceModel] = weakref.WeakKeyDictionary()
 
@@ -73,17 +76,30 @@ class ReferenceModel:
             return Surface(np.hstack((self.xy_pad, self.cov_pad, np.zeros((self.size + 1, 2)))))
         pts = self.xy_pad[:-1]
         d, idx = self.neighbours(pts, min(NORMAL_NEIGHBOURS, self.size), self._normal_radius_m)
-        return Surface(_surface_rows(pts, self._cov, d, idx, self._normal_radius_m))
+        # the nearest neighbour of each point; of the lone ones within _SPACING_MAX_M
+        d_1, j_1 = d[:, 1].copy(), idx[:, 1].copy()
+        lone = np.flatnonzero(~np.isfinite(d_1))
+        if lone.size:
+            d_far, j_far = self.neighbours(pts[lone], 2, _SPACING_MAX_M)
+            d_1[lone], j_1[lone] = d_far[:, 1], j_far[:, 1]
+        return Surface(_surface_rows(pts, self._cov, d, idx, self._normal_radius_m, d_1, j_1))
 
 
 @njit(cache=True, error_model="numpy")
 def _surface_rows(
-    pts: FloatArray, cov: FloatArray, d: FloatArray, idx: NDArray[np.intp], radius_m: float
+    pts: FloatArray,
+    cov: FloatArray,
+    d: FloatArray,
+    idx: NDArray[np.intp],
+    radius_m: float,
+    d_1: FloatArray,
+    j_1: NDArray[np.intp],
 ) -> FloatArray:
     """Surface.rows of the points pts (M, 2) with covariances cov (M, 2, 2) [m^2].
 
     d, idx: (M, k) the k nearest neighbours of each point within radius_m
-    [m] (the point itself first); see Surface for the model.
+    [m] (the point itself first); d_1, j_1: (M,) the distance to and index of each
+    point's nearest neighbour (within _SPACING_MAX_M; inf: none); see Surface.
     """
     M = pts.shape[0]
     rows = np.zeros((M + 1, 7))
@@ -92,9 +108,16 @@ def _surface_rows(
         rows[i, 2], rows[i, 3], rows[i, 4] = cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 1]
         m, mean_x, mean_y, s_xx, s_xy, s_yy = line_scatter(pts, d, idx, i, radius_m)
         if m < 2:
-            # no neighbour within radius_m (clutter; grazing or distant walls sampled
-            # metres apart): nothing says where its surface lies; moved out of every gate
-            rows[i, 0] = rows[i, 1] = _OUT_OF_REACH_M
+            if not np.isfinite(d_1[i]):  # clutter: nothing says where its surface lies
+                rows[i, 0] = rows[i, 1] = _OUT_OF_REACH_M
+                continue
+            # sampled sparser than radius_m: the surface runs towards the nearest
+            # neighbour, along u, and the partner lies within +-d_1 / 2 of r_j on it
+            v = d_1[i] * d_1[i] / 12.0
+            u_x, u_y = (pts[j_1[i], 0] - pts[i, 0]) / d_1[i], (pts[j_1[i], 1] - pts[i, 1]) / d_1[i]
+            rows[i, 2] += v * u_x * u_x
+            rows[i, 3] += v * u_x * u_y
+            rows[i, 4] += v * u_y * u_y
             continue
         phi = 0.5 * np.arctan2(2.0 * s_xy, s_xx - s_yy)  # direction of the line
         t_x, t_y = np.cos(phi), np.sin(phi)
@@ -147,9 +170,13 @@ class Surface:
 
     Points with neighbours but no line (corners, curves) keep r_j, with P_rj plus an
     isotropic d_1^2 / 12 (d_1: distance to the nearest neighbour). Points with no
-    neighbour within normal_radius_m (clutter, or a grazing wall sampled metres apart,
-    whose point-to-point pairs would invent constraints along the wall) are moved out
-    of reach: no gate accepts them.
+    neighbour within normal_radius_m are walls sampled sparser than that (a 1-degree
+    scanner samples any wall beyond ~14 m so, a grazing one much nearer) or clutter:
+    they keep r_j with P_rj + d_1^2 / 12 u u^T, u the direction to the nearest
+    neighbour (the partner lies within +-d_1 / 2 of r_j along the surface towards it).
+    So the far wall that closes a corridor fixes q along the corridor, and a grazing
+    wall constrains q across it and only weakly along it. Those with no neighbour
+    within _SPACING_MAX_M are moved out of reach: no gate accepts them.
 
     rows: (N + 1, 7) = (x, y, P_xx, P_xy, P_yy, t_x, t_y) [m, m^2, -], packed so that
     one gather serves a whole neighbour query; t is the unit direction of the line (0

@@ -30,10 +30,13 @@ outcome: recovery, NEES, corridor degeneracy):
 * The reference is read as samples of its local lines (associate.Surface): r_j on a
   line-like stretch is projected onto the fitted line and its position along the line
   is uninformative (1 m^2), so such pairs constrain q across the wall only, as in
-  point-to-line matching; corners keep point-to-point pairs, and isolated points
-  (clutter, grazing walls sampled metres apart) are never partners. Point to point,
-  a dense scan-to-map reference makes pairs follow the noise and invents constraints
-  along walls (pinning q to T_init along a corridor, with a covariance that says so).
+  point-to-line matching; corners keep point-to-point pairs. Point to point, a dense
+  scan-to-map reference makes pairs follow the noise and invents constraints along
+  walls (pinning q to T_init along a corridor, with a covariance that says so).
+* Walls sampled sparser than normal_radius_m (far walls, grazing ones) keep their
+  points with eq. (3)'s P_rj widened along the surface only (associate.Surface): the
+  far wall that closes a corridor is what fixes q along it (without it eq. (10) gave
+  sigma_x ~ 0.03 m, and seed 000's protocol runs ended 2-6 cm off along corridors).
 * q_min of each association set is one Gauss-Newton step from q_k (eqs. 8-9);
   re-associating until the correction is below epsilon reaches the same fixed point.
   A cycle among a few association sets counts as settled (associate.Settling).
