@@ -278,6 +278,12 @@ class LidarKeyframeConfig(_Model):
     min_distance_m: float = Field(2.0, ge=0)
     min_angle_deg: float = Field(15.0, ge=0)
     max_interval_s: float = Field(10.0, gt=0)
+    # a new keyframe gets a between-factor from each of the last `span` keyframes (1: the
+    # previous one only): their registrations err partly independently, so the chain's
+    # random walk averages down. bench/lidar3d.py part b, ATE without / with loops, span
+    # 1 -> 3: seeds 0, 1, 2: 0.136 / 0.055 -> 0.069 / 0.040, 0.094 / 0.077 -> 0.058 / 0.051,
+    # 0.069 / 0.064 -> 0.067 / 0.051 m; CPU fps 21-23 -> 16-20 (two more registrations)
+    span: int = Field(3, ge=1, le=10, description="keyframes each new one is registered to")
 
 
 class LidarOdometryNoiseConfig(_Model):

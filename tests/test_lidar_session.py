@@ -61,7 +61,10 @@ def test_short_simulated_loop_closes(short_loop: SimSequence, closed: Session3D)
     assert err_graph < err_odo
     kinds = [e.kind for e in closed.graph.edges]
     assert kinds.count(EdgeKind.loop) == closed.stats.loops_accepted
-    assert kinds.count(EdgeKind.scan_match) == closed.stats.nodes - 1
+    # each keyframe k is registered to the previous one, and to at most min(k, span) - 1
+    # more (test_span_factors_measure_the_true_motion)
+    span, n = closed.lidar.keyframe.span, closed.stats.nodes
+    assert n - 1 < kinds.count(EdgeKind.scan_match) <= sum(min(k, span) for k in range(n))
 
 
 def test_map_of_the_loop(short_loop: SimSequence, closed: Session3D) -> None:
@@ -83,7 +86,8 @@ def test_robot_odometry_is_a_second_between_factor(short_loop: SimSequence) -> N
     for k in range(12):
         session.add_scan(tid, short_loop.clouds[k], G[k])
     kinds = [e.kind for e in session.graph.edges]
-    assert kinds.count(EdgeKind.odometry) == kinds.count(EdgeKind.scan_match) >= 1
+    # one beside each consecutive LiDAR factor (the span factors have no odometry twin)
+    assert kinds.count(EdgeKind.odometry) == session.stats.nodes - 1 >= 1
     for e in session.graph.edges:
         if e.kind is EdgeKind.odometry:
             i = int(round(session.keyframe_stamp(e.i) * 10))
@@ -140,3 +144,23 @@ def test_clouds_between_keyframes_share_the_graphs_correction(closed: Session3D)
     # not exactly (1 - alpha): the correction is applied at the cloud, not at b
     assert len(ratios) > 10
     assert 0.9 < np.median(ratios) < 1.1, ratios
+
+
+def test_span_factors_measure_the_true_motion(short_loop: SimSequence, closed: Session3D) -> None:
+    # the between-factors from the keyframes before the previous one (2 and 3 back, ~4-6 m)
+    # are registrations about as good as the consecutive ones (this sparse 16 x 180 sensor
+    # also has a few odometry failures of metres, which every factor across them shares)
+    index = {float(s): k for k, s in enumerate(short_loop.stamps)}
+    G = short_loop.T_world_sensor
+    position = {n: k for k, n in enumerate(closed.keyframe_nodes(0))}
+    errors: dict[int, list[float]] = {1: [], 2: [], 3: []}
+    for e in closed.graph.edges:
+        if e.kind is EdgeKind.scan_match:
+            i, j = index[closed.keyframe_stamp(e.i)], index[closed.keyframe_stamp(e.j)]
+            D = se3_between(se3_between(G[i], G[j]), e.measurement)
+            errors[position[e.j] - position[e.i]].append(float(np.linalg.norm(D[:3, 3])))
+    consecutive = np.median(errors[1])
+    assert consecutive < 0.05
+    for span in (2, 3):
+        assert len(errors[span]) >= 0.9 * len(errors[1])
+        assert np.median(errors[span]) < 1.5 * consecutive

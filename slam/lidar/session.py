@@ -303,6 +303,7 @@ class Session3D:
                 cov = odometry_covariance_3d(T_a_b, self.lidar.odometry_noise)
             self.graph.add_node(node, self.graph.pose(prev.node_id) @ T_a_b)
             self.graph.add_scan_match(prev.node_id, node, T_a_b, cov)
+            self._add_span_factors(traj, node, okf)
             if odom is not None and traj.kf_odom is not None:
                 T_odo = se3_between(traj.kf_odom, odom)
                 self.graph.add_odometry(
@@ -334,6 +335,22 @@ class Session3D:
         traj.offsets.append(np.eye(4))
         self.stats.nodes += 1
         return node
+
+    def _add_span_factors(self, traj: _Trajectory3D, node: int, okf: Keyframe) -> None:
+        """Between-factors to the new keyframe from the keyframes before the previous one
+        (LidarKeyframeConfig.span), each its registration and Hessian plus the floor;
+        one with too little overlap is left out."""
+        span = self.lidar.keyframe.span
+        for other in traj.keyframes[-span:-1]:
+            kf = self._keyframes[other]
+            try:
+                motion = traj.odometry.relative_motion(kf.odometry, okf)
+            except MatchError:
+                continue
+            if not motion.refined:  # the odometry's T_a_b again: no second measurement
+                continue
+            cov = motion.covariance + odometry_covariance_3d(motion.T_a_b, self.lidar.between_floor)
+            self.graph.add_scan_match(other, node, motion.T_a_b, cov)
 
     def _search_loops(self, node: int) -> LoopReport3D:
         kf = self._keyframes[node]
