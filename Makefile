@@ -24,6 +24,9 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[dev]'
+	@# numba's kernels compiled once into their cache, so that the service's first
+	@# requests (make run) do not wait ~40 s for compilation
+	$(PY) docker/warm_numba.py
 	@touch $(STAMP)
 
 # The service on 127.0.0.1:8000 with its store in ./data; the bundled sample is replayed
