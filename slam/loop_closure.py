@@ -28,8 +28,12 @@ minimum inside a wide gate (ACES: a corridor revisited after 12 minutes of drift
 1.2 m off along it), which correlative loops found later contradict; a robust kernel then
 settles half-way between the two. Each loop in tension is matched again by the
 correlative search, in its window around the loop's own measurement: the loop stays if
-the exhaustive optimum is verified and compatible with it (the same D^2 gate), and
-leaves the graph otherwise.
+the exhaustive optimum is verified and sides with it, not with the graph (compatible
+with it by the same D^2 gate, or nearer to it than to the graph's estimate and than the
+graph is), and leaves the graph otherwise. The caller settles the graph and re-verifies
+until every loop in tension is confirmed: wrong loops matched at one aliased place hold
+each other out of tension until the first of them have gone (ACES at 0.28 m keyframe
+spacing: six loops 1.2 m off along a corridor against three correlative ones).
 
 ``LoopClosureSearch.steps`` is the same search as a generator that yields after each
 costly step, so the session can spread it over the scans that follow its keyframe.
@@ -278,6 +282,9 @@ class LoopClosureSearch(_StepwiseSearch):
         # an upper bound of its current one (information only grows), for the pre-filter
         self._sigma2_bound: dict[int, float] = {}
         self._bound_graph: PoseGraph2D | None = None
+        # loops reverify has confirmed (an Edge compares by identity), for its graph
+        self._confirmed: set[Edge] = set()
+        self._reverified_graph: PoseGraph2D | None = None
 
     # ------------------------------------------------------------------ the search
 
@@ -441,31 +448,59 @@ class LoopClosureSearch(_StepwiseSearch):
         """The loops in tension that a correlative search does not confirm (module doc).
 
         Call on a settled graph (every loop in, iterated or batch-optimised); remove the
-        returned loops with ``graph.remove_loops``. A loop is in tension when its residual's
-        D^2 at the estimate exceeds the compatibility gate chi2_3. reference_points(i): as
-        for ``search``; node_points(j): node j's scan in its own frame.
+        returned loops with ``graph.remove_loops``, settle the graph again and call again
+        until nothing is returned: a loop a wrong neighbour held in place comes into
+        tension once that neighbour has gone. A loop is in tension when its residual's
+        D^2 at the estimate exceeds the compatibility gate chi2_3; each loop is matched
+        again once (a confirmed loop stays confirmed). reference_points(i): as for
+        ``search``; node_points(j): node j's scan in its own frame.
         """
         w = self.reverify_window
         if w is None:
             return []
+        if graph is not self._reverified_graph:
+            self._confirmed.clear()
+            self._reverified_graph = graph
         correlative = CorrelativeMatcher(
             matcher, w.linear_window_m, w.angular_window_rad, min_score=w.min_score
         )
         tension = [
-            (e, float(d2))
+            e
             for e, d2 in zip(graph.edges, graph.edge_errors(), strict=True)
-            if e.kind is EdgeKind.loop and d2 > self.chi2_compatibility
+            if e.kind is EdgeKind.loop and d2 > self.chi2_compatibility and e not in self._confirmed
         ]
         unconfirmed = []
-        for e, d2 in tension:
-            T, P = e.measurement, e.covariance
-            result = correlative.match(reference_points(e.i), node_points(e.j), T, P)
-            if self._verify(e.i, e.j, T, P, d2, result).outcome is not LoopOutcome.accepted:
+        for e in tension:
+            result = correlative.match(
+                reference_points(e.i), node_points(e.j), e.measurement, e.covariance
+            )
+            if self._confirms(e, result, between(graph.pose(e.i), graph.pose(e.j))):
+                self._confirmed.add(e)
+            else:
                 unconfirmed.append(e)
         log.info(
             "re-verification: %d loops in tension, %d not confirmed", len(tension), len(unconfirmed)
         )
         return unconfirmed
+
+    def _confirms(self, loop: Edge, result: MatchResult, T_graph: Array) -> bool:
+        """Whether the exhaustive re-match supports the loop against the graph.
+
+        The re-match T_c must be verified and compatible with the loop (the D^2 gate), or
+        choose the loop over the graph: with d^2(A, B) = D^2 under P_loop + P_c,
+        d^2(T_loop, T_c) < d^2(T_graph, T_c) and d^2(T_loop, T_c) < d^2(T_loop, T_graph).
+        The same scans matched from another start may settle a few mm away, tens of
+        sigmas of a tight match, and still side with a loop that the graph misses by
+        metres; a T_c far from both (another aliased place) confirms neither.
+        """
+        T_loop, P_loop = loop.measurement, loop.covariance
+        check = self._verify(loop.i, loop.j, T_loop, P_loop, float("nan"), result)
+        if check.outcome is not LoopOutcome.incompatible:
+            return check.outcome is LoopOutcome.accepted
+        P_c = result.covariance
+        d2_graph = compatibility_d2(T_graph, P_loop, result.T_ref_new, P_c)
+        d2_tension = compatibility_d2(T_loop, P_loop, T_graph, P_c)
+        return check.d2_compatibility < min(d2_graph, d2_tension)
 
     # ------------------------------------------------------------------ helpers
 

@@ -204,11 +204,12 @@ class Session:
             node = self._add_keyframe(traj, scan, T_bl, points, odom, None)
             return self._record(traj, scan, node, True, None, False, self._advance_loops())
 
-        # predicted pose of the scan relative to the current keyframe, from odometry
+        # where the scan is relative to the current keyframe: dead reckoning from the last
+        # match (the fallback), and the odometry since the keyframe (the match's prior)
         assert traj.last_odom is not None and traj.kf_odom is not None
         T_kf_pred = compose(traj.T_kf_scan, between(traj.last_odom, odom))
         traj.last_odom = odom
-        result = self._match_local(traj, points, T_kf_pred, between(traj.kf_odom, odom))
+        result = self._match_local(traj, points, between(traj.kf_odom, odom))
         used = result.converged and result.inliers >= self.config.matcher.min_inliers
         traj.T_kf_scan = result.T_ref_new if used else T_kf_pred
         if not used:
@@ -264,12 +265,21 @@ class Session:
             self._refresh_local_maps()
         return accepted
 
-    def _match_local(
-        self, traj: _Trajectory, points: Points2D, T_kf_pred: Array, T_odom: Array
-    ) -> MatchResult:
+    def _match_local(self, traj: _Trajectory, points: Points2D, T_odom: Array) -> MatchResult:
+        """The scan against the local map from the odometry since the keyframe, T_odom,
+        and its covariance: the prior N(T_odom, P_odom) of the match, a mean and a
+        covariance of the same motion, as for the graph's odometry factor.
+
+        Not from the last match composed with the odometry step: that start carries the
+        last match's error into the next match, so a bias the scans cannot see (along a
+        corridor, each match fell back towards the keyframe) grows scan after scan while
+        each match stays confident (ACES 1015-1019 s: 2.4 m of odometry matched as
+        0.36 m with sigma_x 0.014 m, no keyframe for 4 s). From T_odom, each match's
+        error is its own (there the slide stopped after two scans).
+        """
         assert traj.local_map is not None
-        P_init = odometry_covariance(T_odom, self.config.odometry)
-        return self.matcher.match(traj.local_map.points, points, T_kf_pred, P_init)
+        P_odom = odometry_covariance(T_odom, self.config.odometry)
+        return self.matcher.match(traj.local_map.points, points, T_odom, P_odom)
 
     def _is_keyframe(self, traj: _Trajectory, stamp: float) -> bool:
         k = self.config.keyframe
@@ -410,16 +420,22 @@ class Session:
         re-optimisation of the whole graph; the loops those searches accepted.
 
         Before the batch, once every loop is in, the loops in tension are re-verified
-        (LoopClosureSearch.reverify); those not confirmed leave the graph.
+        (LoopClosureSearch.reverify); those not confirmed leave the graph, which is then
+        batch-optimised and re-verified again until every loop in tension is confirmed:
+        a wrong loop that its wrong neighbours held in place comes into tension once
+        they have gone.
         """
         loops = self.finish_loop_searches()
-        dropped = self.loop_closer.reverify(
-            self.graph, self._loop_reference, self._keyframe_points, self.loop_matcher
-        )
-        if dropped:
-            self.graph.remove_loops(dropped)
-            self.stats.loops_dropped += len(dropped)
-        self.graph.optimize_batch()
+        while True:
+            dropped = self.loop_closer.reverify(
+                self.graph, self._loop_reference, self._keyframe_points, self.loop_matcher
+            )
+            if dropped:
+                self.graph.remove_loops(dropped)
+                self.stats.loops_dropped += len(dropped)
+            self.graph.optimize_batch()
+            if not dropped:
+                break
         self._refresh_local_maps()  # the batch moves keyframes within each window too
         return loops
 

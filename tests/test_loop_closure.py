@@ -14,6 +14,7 @@ from slam.errors import ConfigError, GraphError
 from slam.geometry import Array, between, compose, rotation
 from slam.loop_closure import (
     GlobalSearch,
+    LoopCheck,
     LoopClosureSearch,
     LoopOutcome,
     LoopReport,
@@ -181,11 +182,55 @@ def test_reverify_drops_the_aliased_loops_and_keeps_the_true_ones() -> None:
     d2 = dict(zip(g.edges, g.edge_errors(), strict=True))
     assert all(d2[e] <= search.chi2_compatibility for e in g.edges if e.kind is not EdgeKind.loop)
     # a true loop may stay strained by its neighbours' (chi2 17.5 for (5, 46) with
-    # pIC): a second pass re-matches it, confirms it and keeps every loop
+    # pIC): a second pass matches what is newly in tension, confirms it, keeps every loop
     assert search.reverify(g, scans, scans, matcher) == []
     # nothing to re-verify without a window, nor for the do-nothing closer
     assert LoopClosureSearch().reverify(g, scans, scans, matcher) == []
     assert NoLoopClosure().reverify(g, scans, scans, matcher) == []
+
+
+def test_reverify_keeps_a_loop_its_re_match_sides_with_and_matches_each_loop_once() -> None:
+    # A true loop measured 1.5 cm off with a 1 mm sigma, in a graph the planted wrong
+    # loops pull away: its re-match settles at the true alignment, incompatible with the
+    # loop by the D^2 gate (a tight loop, a different start), yet far nearer to it than
+    # to the graph's estimate, which is farther from the loop still: the scans side with
+    # the loop, and it stays. The wrong loops' re-matches side with neither: they go.
+    run = drive(MatcherMethod.pic)
+    g, gt, scans = run.graph, run.gt, run.scans.__getitem__
+    j = len(gt) - 4
+    wrong = [(i, j) for i in (2, 3, 4)]
+    for i, _ in wrong:
+        T = compose(between(gt[i], gt[j]), PLANTED_OFFSET)
+        g.add_loop(i, j, T, np.diag([1e-4, 1e-4, 1e-5]), RobustKernel(KernelKind.huber, 1.0))
+    tight = g.add_loop(
+        1, j, compose(between(gt[1], gt[j]), (0.015, 0.0, 0.0)), np.diag([1e-6, 1e-6, 1e-7])
+    )
+    g.optimize_batch()
+    search = LoopClosureSearch(skip_recent_nodes=10, reverify_window=GlobalSearch())
+    calls = 0
+    pic = make_matcher(MatcherConfig(method=MatcherMethod.pic))
+
+    class Counting:
+        def match(self, *args):
+            nonlocal calls
+            calls += 1
+            return pic.match(*args)
+
+    d2 = dict(zip(g.edges, g.edge_errors(), strict=True))
+    assert d2[tight] > search.chi2_compatibility  # in tension, so it is re-matched
+    checks: list[LoopCheck] = []
+    verify = search._verify
+    search._verify = lambda *a, **k: checks.append(verify(*a, **k)) or checks[-1]
+    dropped = search.reverify(g, scans, scans, Counting())
+    assert sorted((e.i, e.j) for e in dropped) == wrong
+    rematch = next(c for c in checks if c.i == 1)
+    assert rematch.outcome is LoopOutcome.incompatible  # the plain D^2 gate would drop it
+    g.remove_loops(dropped)
+    g.optimize_batch()
+    assert search.reverify(g, scans, scans, Counting()) == []  # what came into tension
+    # each loop is matched once: the confirmed stay confirmed, the dropped have gone
+    calls = 0
+    assert search.reverify(g, scans, scans, Counting()) == [] and calls == 0
 
 
 def test_a_planted_wrong_candidate_is_rejected_by_the_compatibility_gate() -> None:
