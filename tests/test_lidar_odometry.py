@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 
 from slam.errors import ConfigError, MatchError, ScanError
 from slam.geometry import rotation_angle_rad, se3_between, se3_exp, se3_log, transform_points3
+from slam.lidar.keyframe import PLANE_EIGEN_RATIO
 from slam.lidar.odometry import LidarOdometry, _deskew_gap_m, keyframe_relative_motion
 from slam.lidar.registration import CloudRegistration, RegistrationMethod
 from slam.scan import PointCloud
@@ -210,11 +211,23 @@ def test_redeskew_fixes_the_sweeps_where_the_turn_starts():
 
 def test_keyframe_normals_match_open3d(run):
     """normals_at (PCA of <= 20 neighbours within the radius, on demand) gives Open3D's
-    hybrid-search normals, up to sign, and caches them."""
+    hybrid-search normals, up to sign, where the neighbourhood is a plane, zero where it
+    is not (edges, corners, poles), and caches them."""
     kf = run.keyframe()
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(kf.dense_points))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(kf.normal_radius_m, 20))
     idx = np.arange(0, len(kf.dense_points), 7)
-    cos = np.abs(np.sum(kf.normals_at(idx) * np.asarray(pcd.normals)[idx], axis=1))
+    normals = kf.normals_at(idx)
+    plane = np.any(normals != 0.0, axis=1)
+    assert 0.5 < plane.mean() < 1.0  # most of the city is walls and ground, not all
+    cos = np.abs(np.sum(normals[plane] * np.asarray(pcd.normals)[idx[plane]], axis=1))
     assert np.percentile(cos, 1) > 0.999, np.percentile(cos, 1)
+    # off the planes: the neighbourhood's covariance has two comparable small eigenvalues
+    _, nb = kf.tree.query(
+        kf.dense_points[idx[~plane]], k=20, distance_upper_bound=kf.normal_radius_m
+    )
+    for row in nb[:20]:
+        pts = kf.dense_points[row[row < len(kf.dense_points)]]
+        lam = np.linalg.eigvalsh(np.cov(pts.T))
+        assert lam[0] > PLANE_EIGEN_RATIO * lam[1]
     np.testing.assert_array_equal(kf.normals_at(idx[:5]), kf.normals_at(idx)[:5])

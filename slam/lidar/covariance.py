@@ -93,7 +93,8 @@ def nearest_correspondences(
 ) -> Correspondences:
     """Pair each source point (N, 3, source frame) with its nearest target point within
     max_distance_m [m] after mapping it by T_target_source; normals follow the targets
-    (target_normals: (M, 3), or a function of the paired target indices)."""
+    (target_normals: (M, 3), or a function of the paired target indices), and a target
+    whose normal is zero (no plane there) pairs with nothing."""
     if target_points.shape[0] == 0:
         return Correspondences(np.zeros((0, 3)), np.zeros((0, 3)))
     tree = target_tree if target_tree is not None else cKDTree(target_points)
@@ -101,12 +102,11 @@ def nearest_correspondences(
     d, idx = tree.query(moved, k=1, distance_upper_bound=max_distance_m)
     ok = np.isfinite(d)
     if target_normals is None:
-        normals = None
-    elif callable(target_normals):
-        normals = target_normals(idx[ok])
-    else:
-        normals = target_normals[idx[ok]]
-    return Correspondences(source_points[ok], target_points[idx[ok]], normals)
+        return Correspondences(source_points[ok], target_points[idx[ok]])
+    normals = target_normals(idx[ok]) if callable(target_normals) else target_normals[idx[ok]]
+    plane = np.any(normals != 0.0, axis=1)
+    src, tgt = source_points[ok][plane], target_points[idx[ok]][plane]
+    return Correspondences(src, tgt, normals[plane])
 
 
 def normal_equations(

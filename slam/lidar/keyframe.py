@@ -83,18 +83,28 @@ class Keyframe:
         return cache[idx]
 
 
+# a neighbourhood is a plane when its scatter across the fitted plane is at most this
+# fraction of its scatter along the plane's shorter axis, lambda_0 <= ratio lambda_1: a
+# wall or the ground sampled with 2 cm noise over ~1 m gives ~0.005; a wall-ground
+# corner, a box edge or a pole gives 0.3-1
+PLANE_EIGEN_RATIO = 0.1
+
+
 def _pca_normals(
     points: FloatArray, tree: cKDTree, idx: NDArray[np.intp], radius_m: float, k: int = 20
 ) -> FloatArray:
     """(M, 3) eigenvectors of the smallest eigenvalue of the covariance of each
-    points[idx]'s k nearest neighbours within radius_m (the point itself included)."""
+    points[idx]'s k nearest neighbours within radius_m (the point itself included); zero
+    where the neighbourhood is not a plane (PLANE_EIGEN_RATIO): no point-to-plane pair."""
     d, nb = tree.query(points[idx], k=k, distance_upper_bound=radius_m)
     w = np.isfinite(d)[:, :, None]
     P = points[np.where(w[:, :, 0], nb, idx[:, None])]  # (M, k, 3), misses -> the point
     mean = np.sum(P * w, axis=1) / np.sum(w, axis=1)
     Q = (P - mean[:, None, :]) * w
-    _, V = np.linalg.eigh(np.einsum("mki,mkj->mij", Q, Q))
-    return V[:, :, 0]
+    lam, V = np.linalg.eigh(np.einsum("mki,mkj->mij", Q, Q))
+    normals = V[:, :, 0]
+    normals[lam[:, 0] > PLANE_EIGEN_RATIO * lam[:, 1]] = 0.0
+    return normals
 
 
 @dataclass(frozen=True)
