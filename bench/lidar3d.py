@@ -31,7 +31,7 @@ from slam.lidar.odometry import LidarOdometry
 from slam.lidar.registration import CloudRegistration, RegistrationMethod
 from slam.lidar.session import Session3D, odometry_covariance_3d
 from slam.offline import run_clouds
-from slam.pose_graph import EdgeKind, PoseGraph3D
+from slam.pose_graph import Edge, EdgeKind, PoseGraph3D
 from slam.scan import PointCloud
 from slam.sim.sequence import simulate_loop
 
@@ -217,6 +217,11 @@ def part_b(
     return runs
 
 
+def factor_error(e: Edge, truth: dict[int, Array]) -> Array:
+    """xi = Log(T_i_j^-1 T_i_j_true) (6,), Pose3 order: a factor's error against the truth."""
+    return se3_log(se3_between(e.measurement, se3_between(truth[e.i], truth[e.j])))
+
+
 def factor_nees(session: Session3D, truth: dict[int, Array]) -> dict[str, tuple[float, float]]:
     """(mean, median) over the factors of each kind of NEES = xi^T P^-1 xi, xi = Log(T_i_j^-1
     T_i_j_true) (6 dof: expected mean 6, median 5.35). 'hessian' is the keyframe
@@ -227,7 +232,7 @@ def factor_nees(session: Session3D, truth: dict[int, Array]) -> dict[str, tuple[
     for e in session.graph.edges:
         if e.kind not in (EdgeKind.scan_match, EdgeKind.loop):
             continue
-        xi = se3_log(se3_between(e.measurement, se3_between(truth[e.i], truth[e.j])))
+        xi = factor_error(e, truth)
         if e.kind is EdgeKind.loop:
             out["loop"].append(float(xi @ np.linalg.solve(e.covariance, xi)))
             continue
@@ -250,13 +255,7 @@ def reweighted(session: Session3D, truth: dict[int, Array]) -> PoseGraph3D:
     (6, 6): the best any covariance of these factors can do with these measurements, so
     the ATE it gives is the floor for better covariances alone."""
     edges = session.graph.edges
-    xi = np.array(
-        [
-            se3_log(se3_between(e.measurement, se3_between(truth[e.i], truth[e.j])))
-            for e in edges
-            if e.kind is EdgeKind.scan_match
-        ]
-    )
+    xi = np.array([factor_error(e, truth) for e in edges if e.kind is EdgeKind.scan_match])
     S = xi.T @ xi / len(xi)
     graph = PoseGraph3D()
     priors = session.graph.priors

@@ -24,7 +24,7 @@ from slam.config import LidarConfig, LidarOdometryNoiseConfig, SlamConfig
 from slam.errors import MatchError, SlamError
 from slam.geometry import Array, rotation_angle_rad, se3_between, se3_exp, se3_log
 from slam.lidar.loops import LidarLoopSearch, LoopCheck3D, LoopReport3D, NoLoopClosure3D
-from slam.lidar.odometry import Keyframe, LidarOdometry
+from slam.lidar.odometry import Keyframe, LidarOdometry, RelativeMotion
 from slam.lidar.place import PlaceRecognizer, ScanContext
 from slam.lidar.registration import CloudRegistration, PreparedCloud, RegistrationMethod
 from slam.maps.pointcloud import PointCloudMap, voxel_downsample
@@ -293,9 +293,7 @@ class Session3D:
             )
             try:
                 motion = traj.odometry.relative_motion(prev.odometry, okf)
-                T_a_b = motion.T_a_b
-                # the Hessian describes white noise only: add the drift floor
-                cov = motion.covariance + odometry_covariance_3d(T_a_b, self.lidar.between_floor)
+                T_a_b, cov = motion.T_a_b, self._between_covariance(motion)
             except MatchError as exc:  # too little overlap for the Hessian
                 log.warning("keyframe %d: %s; motion-model covariance instead", node, exc)
                 self.stats.between_fallbacks += 1
@@ -349,8 +347,12 @@ class Session3D:
                 continue
             if not motion.refined:  # the odometry's T_a_b again: no second measurement
                 continue
-            cov = motion.covariance + odometry_covariance_3d(motion.T_a_b, self.lidar.between_floor)
-            self.graph.add_scan_match(other, node, motion.T_a_b, cov)
+            self.graph.add_scan_match(other, node, motion.T_a_b, self._between_covariance(motion))
+
+    def _between_covariance(self, motion: RelativeMotion) -> Array:
+        """A keyframe registration's covariance for the graph: its Hessian, which describes
+        white noise only, plus the drift floor (LidarConfig.between_floor)."""
+        return motion.covariance + odometry_covariance_3d(motion.T_a_b, self.lidar.between_floor)
 
     def _search_loops(self, node: int) -> LoopReport3D:
         kf = self._keyframes[node]

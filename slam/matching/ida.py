@@ -89,23 +89,16 @@ def helix_distance(q0: Array, p: FloatArray, n: FloatArray, L_m: float) -> Float
     return out
 
 
+@njit(cache=True, error_model="numpy")
 def ida_select(
     d: FloatArray,
     max_reject_fraction: float = 0.2,
     gate_factor: float = 3.0,
     min_gate_m: float = 0.01,
 ) -> NDArray[np.bool_]:
-    """The associations kept (True) given their helix distances d (N,) [m] (step 3).
-
-    gate_factor >= 1, so at most int(max_reject_fraction * N) are dropped."""
-    return _gate(d, max_reject_fraction, gate_factor, min_gate_m)
-
-
-@njit(cache=True, error_model="numpy")
-def _gate(
-    d: FloatArray, max_reject_fraction: float, gate_factor: float, min_gate_m: float
-) -> NDArray[np.bool_]:
-    """~(d > max(gate_factor * d_s, min_gate_m)), d_s the (N - cap)-th smallest of d (N,)."""
+    """The associations kept (True) given their helix distances d (N,) [m] (step 3):
+    ~(d > max(gate_factor * d_s, min_gate_m)), d_s the (N - cap)-th smallest of d, so
+    (gate_factor >= 1) at most cap = int(max_reject_fraction * N) are dropped."""
     if d.size == 0:
         return np.ones(0, dtype=np.bool_)
     s = d.size - 1 - int(max_reject_fraction * d.size)
